@@ -1,0 +1,25 @@
+"""jnd-patch: Action-JND-guided visual-token compression for Llama-based VLAs."""
+
+from .errors import EstimatorFileError, JNDPatchError, UnsupportedModelError
+from .estimators import EstimatorConfig, JNDEstimator, load_estimator, save_estimator
+from .layout import VisualLayout
+from .patch import PatchHandle, ReuseSettings, apply, remove
+from .state import StepReport
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "EstimatorConfig",
+    "EstimatorFileError",
+    "JNDEstimator",
+    "JNDPatchError",
+    "PatchHandle",
+    "ReuseSettings",
+    "StepReport",
+    "UnsupportedModelError",
+    "VisualLayout",
+    "apply",
+    "load_estimator",
+    "remove",
+    "save_estimator",
+]

@@ -1,0 +1,1 @@
+"""Monkey-patching hooks: forward replacement, the reuse forwards and version glue."""

@@ -1,0 +1,95 @@
+"""All transformers-version glue lives here, and nowhere else.
+
+Supported: 4.40.1 (OpenVLA's pin; layer returns a tuple, RoPE inside each attention,
+cache passed as ``past_key_value``) and 5.27.1 (layer returns a tensor, RoPE at model
+level, cache passed as ``cache``). Versions in between or newer get a warning.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import torch
+import transformers
+from packaging.version import Version
+from torch import nn
+from transformers.models.llama.modeling_llama import apply_rotary_pos_emb, repeat_kv
+
+from ..errors import UnsupportedModelError
+
+TESTED_VERSIONS = ("4.40.1", "5.27.1")
+MIN_VERSION = Version("4.40.0")
+VERSION = Version(transformers.__version__)
+LAYER_RETURNS_TUPLE = VERSION < Version("4.54.0")
+CACHE_KWARGS = ("cache", "past_key_values", "past_key_value")
+CACHE_KWARG = "cache" if VERSION >= Version("5.24.0") else "past_key_values"
+
+__all__ = [
+    "apply_rotary_pos_emb",
+    "repeat_kv",
+    "check_version",
+    "find_cache",
+    "cache_length",
+    "layer_output",
+    "rotary_cos_sin",
+    "output_cache",
+    "CACHE_KWARG",
+]
+
+
+def check_version() -> None:
+    """Refuse transformers older than 4.40; warn on versions other than the tested ones."""
+    if VERSION < MIN_VERSION:
+        raise UnsupportedModelError(
+            f"transformers {VERSION} is not supported; install one of the tested versions "
+            f"{', '.join(TESTED_VERSIONS)}"
+        )
+    if str(VERSION) not in TESTED_VERSIONS:
+        warnings.warn(
+            f"jnd-patch is tested with transformers {' and '.join(TESTED_VERSIONS)}; "
+            f"{VERSION} may work but is untested",
+            stacklevel=3,
+        )
+
+
+def find_cache(kwargs: dict[str, Any]) -> Any:
+    """The KV cache object passed to a decoder or layer call, whatever its keyword."""
+    for name in CACHE_KWARGS:
+        if kwargs.get(name) is not None:
+            return kwargs[name]
+    return None
+
+
+def cache_length(cache: Any) -> int:
+    """Tokens already in ``cache`` (legacy tuples, Cache objects or None)."""
+    if cache is None:
+        return 0
+    if isinstance(cache, (tuple, list)):
+        return int(cache[0][0].shape[-2]) if len(cache) else 0
+    return int(cache.get_seq_length())
+
+
+def layer_output(hidden: torch.Tensor, kwargs: dict[str, Any]) -> Any:
+    """What a decoder layer returns in this transformers version."""
+    if not LAYER_RETURNS_TUPLE:
+        return hidden
+    out: tuple = (hidden,)
+    if kwargs.get("output_attentions"):
+        out += (None,)
+    if kwargs.get("use_cache"):
+        out += (find_cache(kwargs),)
+    return out
+
+
+def rotary_cos_sin(decoder: nn.Module, like: torch.Tensor, position_ids: torch.Tensor):
+    """RoPE (cos, sin) of shape (1, L, head_dim) for ``position_ids`` (1, L)."""
+    rotary = getattr(decoder, "rotary_emb", None)
+    if rotary is None:  # 4.40-4.47: one rotary module per attention
+        rotary = decoder.layers[0].self_attn.rotary_emb
+    return rotary(like, position_ids)
+
+
+def output_cache(output: Any) -> Any:
+    """The cache returned by a causal-LM forward."""
+    return getattr(output, "cache", None) if CACHE_KWARG == "cache" else output.past_key_values

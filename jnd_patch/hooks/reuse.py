@@ -1,0 +1,126 @@
+"""Patched Llama decoder-layer and attention forwards for stale-KV reuse.
+
+During a planned prefill, each layer ``i >= plan.own_from`` runs here instead of in
+transformers: positions reused at a controlled layer leave the hidden-state sequence
+(no Q/K/V/O/MLP work for them from then on), their keys/values are the previous step's,
+and the recomputed positions refresh the store. The last layer puts the sequence back
+into its original layout. Every other call (decode steps, early layers, no plan) goes
+to the original forward untouched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import UnsupportedModelError
+from ..selection import attention_probs, mean_entropy
+from ..state import StepPlan
+from . import compat
+
+
+def layer_forward(layer: nn.Module, idx: int, get_plan: Callable[[], StepPlan | None]):
+    """Factory for ``replace_forward``: the decoder-layer forward of layer ``idx``."""
+
+    def make(original: Callable) -> Callable:
+        def forward(hidden_states: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
+            plan = get_plan()
+            if plan is None or idx < plan.own_from:
+                return original(hidden_states, *args, **kwargs)
+            if args:
+                raise UnsupportedModelError(
+                    "decoder layer called with positional arguments (gradient checkpointing?); "
+                    "jnd-patch runs at inference only: call model.eval() and disable checkpointing"
+                )
+            return _layer_step(layer, idx, plan, hidden_states, kwargs)
+
+        return forward
+
+    return make
+
+
+def attention_forward(attn: nn.Module, idx: int):
+    """Factory for ``replace_forward``: the attention forward of layer ``idx``."""
+
+    def make(original: Callable) -> Callable:
+        def forward(hidden_states: torch.Tensor, *args: Any, jnd_plan: StepPlan | None = None,
+                    jnd_cache: Any = None, **kwargs: Any) -> Any:
+            if jnd_plan is None:
+                return original(hidden_states, *args, **kwargs)
+            return _attention_step(attn, idx, jnd_plan, jnd_cache, hidden_states)
+
+        return forward
+
+    return make
+
+
+def _layer_step(layer: nn.Module, idx: int, plan: StepPlan, hidden: torch.Tensor, kwargs: dict) -> Any:
+    if idx in plan.drop:
+        hidden = hidden[:, plan.drop[idx]]
+    residual = hidden
+    attn_out = layer.self_attn(
+        layer.input_layernorm(hidden), jnd_plan=plan, jnd_cache=compat.find_cache(kwargs)
+    )
+    hidden = residual + attn_out
+    hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))
+    if idx == plan.last_layer:
+        hidden = _restore_layout(plan, hidden)
+    return compat.layer_output(hidden, kwargs)
+
+
+def _restore_layout(plan: StepPlan, hidden: torch.Tensor) -> torch.Tensor:
+    """Full-length output: reused positions get the previous step's last-layer output."""
+    kept, reused = plan.kept[plan.last_layer], plan.reused[plan.last_layer]
+    if reused.numel():
+        full = hidden.new_empty(hidden.shape[0], plan.seq_len, hidden.shape[-1])
+        full[:, kept] = hidden
+        full[:, plan.vis_start + reused] = plan.prev_final[:, reused].to(hidden.dtype)
+        hidden = full
+    plan.final_visual = hidden[:, plan.vis_start : plan.vis_start + plan.num_visual].detach()
+    return hidden
+
+
+def _scatter_stale(fresh: torch.Tensor, stale: torch.Tensor, plan: StepPlan, idx: int) -> torch.Tensor:
+    """(B, KV, n, hd) fresh states at kept positions + stale visual states -> (B, KV, L, hd)."""
+    reused = plan.reused[idx]
+    if not reused.numel():
+        return fresh
+    full = fresh.new_empty(fresh.shape[0], fresh.shape[1], plan.seq_len, fresh.shape[-1])
+    full[:, :, plan.kept[idx]] = fresh
+    full[:, :, plan.vis_start + reused] = stale[:, :, reused].to(fresh.dtype)
+    return full
+
+
+def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, cache: Any, x: torch.Tensor) -> torch.Tensor:
+    b, n, _ = x.shape
+    hd = attn.head_dim
+    q = attn.q_proj(x).view(b, n, -1, hd).transpose(1, 2)
+    k = attn.k_proj(x).view(b, n, -1, hd).transpose(1, 2)
+    v = attn.v_proj(x).view(b, n, -1, hd).transpose(1, 2)
+    kept = plan.kept[idx]
+    q, k = compat.apply_rotary_pos_emb(q, k, plan.cos[:, kept], plan.sin[:, kept])
+    stale_k, stale_v = plan.prev_kv.get(idx, (None, None))
+    keys = _scatter_stale(k, stale_k, plan, idx)
+    values = _scatter_stale(v, stale_v, plan, idx)
+    vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
+    plan.new_kv[idx] = (keys[:, :, vis].detach(), values[:, :, vis].detach())
+    if cache is not None:
+        keys, values = cache.update(keys, values, idx)
+    groups = q.shape[1] // keys.shape[1]
+    keys, values = compat.repeat_kv(keys, groups), compat.repeat_kv(values, groups)
+    if n == plan.seq_len:
+        out = F.scaled_dot_product_attention(q, keys, values, is_causal=plan.causal)
+    else:
+        mask = None
+        if plan.causal:  # queries are a subset of the keys: mask by absolute position
+            mask = torch.arange(plan.seq_len, device=x.device)[None, :] <= kept[:, None]
+        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
+    probs = attention_probs(q[0][:, plan.text_rows[idx]], keys[0], plan.text_pos, plan.causal)
+    plan.entropy[idx] = mean_entropy(probs)
+    if idx == plan.attn_layer:
+        plan.attention = probs.mean(dim=(0, 1))[vis]
+    return attn.o_proj(out.transpose(1, 2).reshape(b, n, -1))

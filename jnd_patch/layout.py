@@ -1,0 +1,165 @@
+"""Where the visual tokens sit in a VLA's decoder sequence, and how to find them.
+
+OpenVLA-style models are recognised by duck typing; any other Llama-based VLA is
+described explicitly with a :class:`VisualLayout`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from .errors import UnsupportedModelError
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+REFERENCE_DEPTH = 32  # the layer indices of the paper's defaults are for Llama-2-7B
+
+
+@dataclass(frozen=True)
+class VisualLayout:
+    """Decoder-sequence layout of a VLA prefill.
+
+    ``[start-1 other tokens][views * grid visual tokens][text_start_offset others]
+    [text queries ...][text_end_offset trailing tokens]``. The text queries are the rows
+    whose attention to the visual tokens protects them (VLA-Cache).
+    """
+
+    start: int = 1
+    grid: tuple[int, int] = (16, 16)
+    views: int = 1
+    image_size: int = 224
+    text_start_offset: int = 0
+    text_end_offset: int = 0
+    bidirectional: bool = False
+    pixel_mean: tuple[float, float, float] = IMAGENET_MEAN
+    pixel_std: tuple[float, float, float] = IMAGENET_STD
+    backbone: str = "custom"
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "grid", tuple(int(g) for g in self.grid))
+        if self.start < 0 or self.views < 1 or min(self.grid) < 1:
+            raise UnsupportedModelError(f"invalid VisualLayout {self}")
+        if self.image_size % self.grid[0] or self.image_size % self.grid[1]:
+            raise UnsupportedModelError(
+                f"VisualLayout: image_size {self.image_size} is not a multiple of grid {self.grid}"
+            )
+
+    @property
+    def tokens_per_view(self) -> int:
+        return self.grid[0] * self.grid[1]
+
+    @property
+    def num_visual(self) -> int:
+        return self.views * self.tokens_per_view
+
+    @property
+    def patch(self) -> int:
+        return self.image_size // self.grid[0]
+
+    @property
+    def end(self) -> int:
+        return self.start + self.num_visual
+
+    def text_positions(self, seq_len: int, device: torch.device | None = None) -> torch.Tensor:
+        lo, hi = self.end + self.text_start_offset, seq_len - self.text_end_offset
+        if hi <= lo:
+            raise UnsupportedModelError(
+                f"sequence of {seq_len} tokens has no text queries after the visual block "
+                f"(visual tokens end at {self.end}); check the VisualLayout"
+            )
+        return torch.arange(lo, hi, device=device)
+
+    def frames(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        """Recover (views, 3, H, W) RGB frames in [0, 1] from processor-normalised pixels.
+
+        Each view's channel group starts with 3 channels normalised by ``pixel_mean`` /
+        ``pixel_std`` (OpenVLA: the DINOv2 half of its 6 channels per image).
+        """
+        if pixel_values.dim() != 4 or pixel_values.shape[1] % self.views:
+            raise UnsupportedModelError(
+                f"pixel_values of shape {tuple(pixel_values.shape)} do not hold {self.views} views"
+            )
+        per_view = pixel_values.shape[1] // self.views
+        pv = pixel_values[0].float()
+        mean = torch.tensor(self.pixel_mean, device=pv.device)[:, None, None]
+        std = torch.tensor(self.pixel_std, device=pv.device)[:, None, None]
+        out = [pv[v * per_view : v * per_view + 3] * std + mean for v in range(self.views)]
+        return torch.stack(out).clamp(0, 1)
+
+
+def scale_layer(index: int, num_layers: int) -> int:
+    """Map a layer index of the 32-layer reference onto a ``num_layers`` model.
+
+    Rule: ``round(index * num_layers / 32)``, kept inside [1, num_layers - 1] (layer 0 is
+    always computed in full). Identity on a 32-layer model; on 12 layers 2, 6, 9, 11 -> 1,
+    2, 3, 4 and 15 -> 6 (the middle).
+    """
+    return min(max(round(index * num_layers / REFERENCE_DEPTH), 1), num_layers - 1)
+
+
+def scale_layers(indices: tuple[int, ...], num_layers: int) -> tuple[int, ...]:
+    return tuple(sorted({scale_layer(i, num_layers) for i in indices}))
+
+
+@dataclass
+class ResolvedModel:
+    """The parts of a VLA the patch works on."""
+
+    top: nn.Module  # receives ``pixel_values`` (None for a plain language model)
+    decoder: nn.Module  # the LlamaModel whose layers are patched
+    layout: VisualLayout
+
+
+def _llama_classes() -> tuple[type, type]:
+    from transformers import LlamaForCausalLM, LlamaModel
+
+    return LlamaForCausalLM, LlamaModel
+
+
+def resolve_model(model: nn.Module, layout: VisualLayout | None) -> ResolvedModel:
+    """Find the Llama decoder and the visual layout of ``model``; clear error otherwise."""
+    causal_lm, llama = _llama_classes()
+    if all(hasattr(model, a) for a in ("vision_backbone", "projector", "language_model")):
+        lm = model.language_model
+        if not isinstance(lm, causal_lm):
+            raise UnsupportedModelError(
+                f"{type(model).__name__}.language_model is {type(lm).__name__}; jnd-patch patches "
+                "Llama decoders (LlamaForCausalLM) only"
+            )
+        return ResolvedModel(model, lm.model, layout or openvla_layout(model))
+    if layout is None:
+        raise UnsupportedModelError(
+            f"{type(model).__name__} is not an OpenVLA-style VLA (vision_backbone + projector + "
+            "language_model); describe where its visual tokens sit with "
+            "layout=jnd_patch.VisualLayout(start=..., grid=..., views=...)"
+        )
+    if isinstance(model, causal_lm):
+        return ResolvedModel(model, model.model, layout)
+    if isinstance(model, llama):
+        return ResolvedModel(model, model, layout)
+    for name in ("language_model", "model", "llm"):
+        sub = getattr(model, name, None)
+        if isinstance(sub, causal_lm):
+            return ResolvedModel(model, sub.model, layout)
+        if isinstance(sub, llama):
+            return ResolvedModel(model, sub, layout)
+    raise UnsupportedModelError(
+        f"no Llama decoder found in {type(model).__name__}; jnd-patch supports Llama-based VLAs "
+        "(a LlamaForCausalLM at .language_model, .model or .llm)"
+    )
+
+
+def openvla_layout(model: nn.Module) -> VisualLayout:
+    """Layout of an OpenVLA-style model: visual tokens right after BOS, one grid per image."""
+    backbone = model.vision_backbone
+    views = int(getattr(backbone, "num_images_in_input", 1))
+    featurizer = getattr(backbone, "featurizer", None)
+    patch_embed = getattr(featurizer, "patch_embed", None)
+    n = int(getattr(patch_embed, "num_patches", 256))
+    side = int(round(n**0.5))
+    if side * side != n:
+        raise UnsupportedModelError(f"vision backbone yields {n} patches per image, not a square grid")
+    return VisualLayout(start=1, grid=(side, side), views=views, backbone="openvla")

@@ -1,0 +1,149 @@
+"""Token-selection math (Algorithm 1 of the paper) as plain tensor functions.
+
+Nothing here knows about models or hooks: inputs are frames, score vectors and index
+sets, outputs are index tensors. Index tensors are 1-D ``torch.long`` over the visual
+tokens of one view or of all views (0 .. N-1).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+
+POLICIES = ("soft", "strict_guarded")
+
+
+def frame_patches(frame: torch.Tensor, patch: int) -> torch.Tensor:
+    """(3, H, W) frame -> (H/p * W/p, 3*p*p) flattened patches in row-major grid order."""
+    c, h, w = frame.shape
+    if h % patch or w % patch:
+        raise ValueError(f"frame {h}x{w} is not divisible into {patch}px patches")
+    x = frame.reshape(c, h // patch, patch, w // patch, patch)
+    return x.permute(1, 3, 0, 2, 4).reshape((h // patch) * (w // patch), c * patch * patch)
+
+
+def patch_similarity(current: torch.Tensor, previous: torch.Tensor, patch: int = 14) -> torch.Tensor:
+    """Cosine similarity of aligned RGB patches of two (3, H, W) frames -> (N,)."""
+    a = frame_patches(current.float(), patch)
+    b = frame_patches(previous.float(), patch)
+    return torch.nn.functional.cosine_similarity(a, b, dim=1, eps=1e-8)
+
+
+def top_indices(values: torch.Tensor, k: int, among: torch.Tensor | None = None) -> torch.Tensor:
+    """Indices of the ``k`` largest ``values`` (restricted to ``among``), best first.
+
+    Ties break by lower index so selections are deterministic.
+    """
+    idx = torch.arange(values.numel(), device=values.device) if among is None else among
+    if idx.numel() == 0 or k <= 0:
+        return idx[:0]
+    order = torch.sort(values[idx], descending=True, stable=True).indices
+    return idx[order[: min(k, idx.numel())]]
+
+
+def stable_set(similarity: torch.Tensor, tau: float, k_stable: int) -> torch.Tensor:
+    """Eq. 11: patches with similarity >= tau, at most ``k_stable`` of them by similarity."""
+    above = torch.nonzero(similarity >= tau).flatten()
+    return top_indices(similarity, k_stable, among=above)
+
+
+def set_difference(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Elements of ``a`` not in ``b``, in the order of ``a``."""
+    return a[~torch.isin(a, b)]
+
+
+def guard_size(num_visual: int, budget: int, guard_fraction: float) -> int:
+    """Size of the never-reused guard set for ``strict_guarded``.
+
+    Rule: the top ``floor(guard_fraction * N)`` positions of previous-step text-to-vision
+    attention, shrunk to ``N - budget`` when the budget needs the room. With the default
+    fraction 0.1 every budget up to 0.9 * N keeps the full guard, and every budget < N is
+    feasible.
+    """
+    return max(0, min(math.floor(guard_fraction * num_visual), num_visual - budget))
+
+
+def reuse_order(
+    scores: torch.Tensor,
+    candidates: torch.Tensor,
+    budget: int,
+    policy: str,
+    guard: torch.Tensor,
+) -> tuple[torch.Tensor, int]:
+    """Visual positions to reuse, highest priority first, and how many are safe candidates.
+
+    ``soft``: TopK of the candidates by score (may fall short of ``budget``).
+    ``strict_guarded``: the same, then filled to exactly ``budget`` from the fallback pool
+    (all positions minus the guard minus those already taken), again by score.
+    Every layer's reuse set is a prefix of the returned order (the schedule only grows).
+    """
+    if policy not in POLICIES:
+        raise ValueError(f"unknown reuse policy {policy!r}; use one of {POLICIES}")
+    n = scores.numel()
+    if not 0 <= budget < n + 1:
+        raise ValueError(f"budget {budget} outside [0, {n}]")
+    safe = top_indices(scores, budget, among=set_difference(candidates, guard))
+    if policy == "soft" or safe.numel() == budget:
+        return safe, safe.numel()
+    pool = torch.ones(n, dtype=torch.bool, device=scores.device)
+    pool[guard] = False
+    pool[safe] = False
+    fill = top_indices(scores, budget - safe.numel(), among=torch.nonzero(pool).flatten())
+    if safe.numel() + fill.numel() != budget:
+        raise ValueError(
+            f"strict_guarded cannot reach budget {budget}: guard of {guard.numel()} leaves "
+            f"{n - guard.numel()} positions"
+        )
+    return torch.cat([safe, fill]), safe.numel()
+
+
+def layer_budgets(ratio: float, num_visual: int, weights: list[float]) -> list[int]:
+    """Per controlled layer reuse counts: ``round(ratio * N * w)``, non-decreasing, deepest = ratio * N.
+
+    ``weights`` are relative depths of the schedule in [0, 1] with the last equal to 1.
+    """
+    deepest = round(ratio * num_visual)
+    out, prev = [], 0
+    for w in weights:
+        prev = max(prev, min(deepest, round(deepest * float(w))))
+        out.append(prev)
+    if out:
+        out[-1] = deepest
+    return out
+
+
+def entropy_schedule(entropies: torch.Tensor, controlled: list[int], growth: float = 0.55) -> list[float]:
+    """VLA-Cache's layer schedule from per-layer attention entropy.
+
+    ``entropies`` holds one mean entropy per recorded layer (in depth order) and
+    ``controlled`` the positions of the controlled layers in it. Reuse = 1 - min-max
+    normalised entropy, increases damped by ``growth``; then made non-decreasing over the
+    controlled layers and scaled so the deepest one is 1. Degenerate input -> uniform.
+    """
+    e = entropies.float()
+    reuse = 1.0 - (e - e.min()) / (e.max() - e.min() + 1e-10)
+    for i in range(1, reuse.numel()):
+        delta = reuse[i] - reuse[i - 1]
+        if delta > 0:
+            reuse[i] = reuse[i - 1] + delta * growth
+    w = torch.cummax(reuse[controlled], dim=0).values
+    if w.numel() == 0 or float(w[-1]) <= 1e-6:
+        return [1.0] * len(controlled)
+    return (w / w[-1]).tolist()
+
+
+def attention_probs(
+    q: torch.Tensor, k: torch.Tensor, q_pos: torch.Tensor, causal: bool
+) -> torch.Tensor:
+    """Softmax attention of query rows (H, t, hd) over keys (H, L, hd) at absolute positions."""
+    logits = (q.float() @ k.float().transpose(-1, -2)) / math.sqrt(q.shape[-1])
+    if causal:
+        key_pos = torch.arange(k.shape[-2], device=k.device)
+        logits = logits.masked_fill(key_pos[None, None, :] > q_pos[None, :, None], float("-inf"))
+    return logits.softmax(dim=-1)
+
+
+def mean_entropy(probs: torch.Tensor) -> torch.Tensor:
+    """Mean over heads and rows of the entropy of attention rows (H, t, L)."""
+    return -(probs * torch.log(probs + 1e-10)).sum(-1).mean()

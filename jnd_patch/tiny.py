@@ -1,0 +1,152 @@
+"""Tiny, randomly initialised stand-ins with the real models' layouts (tests, demo, benchmarks).
+
+``TinyOpenVLA`` mirrors OpenVLA as loaded from the hub: ``vision_backbone`` (patch
+embedding to a 16x16 grid per image), ``projector`` and a ``LlamaForCausalLM`` at
+``language_model``; the prefill is ``[BOS][256 visual][prompt]`` and ``predict_action``
+decodes 7 action tokens greedily (one prefill + 6 one-token forwards on the KV cache),
+exactly the call pattern of ``generate``. Random weights: its actions mean nothing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+from torch import nn
+from transformers import LlamaConfig, LlamaForCausalLM
+
+from .hooks import compat
+from .layout import IMAGENET_MEAN, IMAGENET_STD
+
+ACTION_DIM = 7
+VOCAB = 32064  # OpenVLA's padded Llama-2 vocabulary; action tokens are ids 31744..31999
+N_BINS = 256
+
+
+def tiny_llama_config(layers: int = 12, hidden: int = 64, heads: int = 4, kv_heads: int = 2,
+                      intermediate: int = 128, attn: str = "sdpa") -> LlamaConfig:
+    cfg = LlamaConfig(vocab_size=VOCAB, hidden_size=hidden, intermediate_size=intermediate,
+                      num_hidden_layers=layers, num_attention_heads=heads, num_key_value_heads=kv_heads,
+                      max_position_embeddings=2048, rms_norm_eps=1e-6, bos_token_id=1, eos_token_id=2)
+    cfg._attn_implementation = attn
+    return cfg
+
+
+class _PatchEmbed(nn.Module):
+    def __init__(self, in_ch: int, dim: int, patch: int, image: int) -> None:
+        super().__init__()
+        self.proj = nn.Conv2d(in_ch, dim, patch, stride=patch)
+        self.num_patches = (image // patch) ** 2
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.proj(x).flatten(2).transpose(1, 2)
+
+
+class _Featurizer(nn.Module):
+    def __init__(self, in_ch: int, dim: int, patch: int, image: int) -> None:
+        super().__init__()
+        self.patch_embed = _PatchEmbed(in_ch, dim, patch, image)
+        self.norm = nn.LayerNorm(dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.norm(self.patch_embed(x))
+
+
+class TinyVisionBackbone(nn.Module):
+    """One featurizer over each image's 6 channels (OpenVLA: DINOv2 + SigLIP, fused)."""
+
+    def __init__(self, dim: int = 96, patch: int = 14, image: int = 224, num_images: int = 1) -> None:
+        super().__init__()
+        self.num_images_in_input = num_images
+        self.featurizer = _Featurizer(6, dim, patch, image)
+        self.embed_dim = dim
+
+    def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
+        views = pixel_values.split(6, dim=1)
+        return torch.cat([self.featurizer(v) for v in views], dim=1)
+
+
+class TinyProjector(nn.Module):
+    def __init__(self, vision_dim: int, llm_dim: int) -> None:
+        super().__init__()
+        self.fc1, self.act, self.fc2 = nn.Linear(vision_dim, 2 * llm_dim), nn.GELU(), nn.Linear(2 * llm_dim, llm_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act(self.fc1(x)))
+
+
+class TinyOpenVLA(nn.Module):
+    """OpenVLA-shaped VLA with random weights (see module docstring)."""
+
+    def __init__(self, config: LlamaConfig | None = None, vision_dim: int = 96, seed: int = 0) -> None:
+        super().__init__()
+        torch.manual_seed(seed)
+        config = config or tiny_llama_config()
+        self.config = config
+        self.vision_backbone = TinyVisionBackbone(vision_dim)
+        self.projector = TinyProjector(vision_dim, config.hidden_size)
+        self.language_model = LlamaForCausalLM(config)
+        self.bin_centers = np.linspace(-1, 1, N_BINS)
+        self.bin_centers = (self.bin_centers[:-1] + self.bin_centers[1:]) / 2.0
+        self.eval()
+
+    def embed(self, input_ids: torch.Tensor, pixel_values: torch.Tensor) -> torch.Tensor:
+        """``[BOS][projected patches][rest of input_ids]`` as the decoder sees it."""
+        patches = self.projector(self.vision_backbone(pixel_values.to(self.projector.fc1.weight.dtype)))
+        text = self.language_model.get_input_embeddings()(input_ids)
+        return torch.cat([text[:, :1], patches, text[:, 1:]], dim=1)
+
+    def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
+                pixel_values: torch.Tensor | None = None, past_key_values=None, use_cache: bool = True):
+        lm = self.language_model
+        if past_key_values is not None:  # cached decode step, as in Prismatic
+            return lm(input_ids=input_ids, use_cache=use_cache, **{compat.CACHE_KWARG: past_key_values})
+        embeds = self.embed(input_ids, pixel_values)
+        mask = None
+        if attention_mask is not None:
+            mask = torch.ones(embeds.shape[:2], dtype=attention_mask.dtype, device=embeds.device)
+        return lm(inputs_embeds=embeds, attention_mask=mask, use_cache=use_cache)
+
+    @torch.no_grad()
+    def predict_action_tokens(self, input_ids: torch.Tensor, pixel_values: torch.Tensor,
+                              attention_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """Greedy decode of the 7 action tokens; returns (tokens (7,), logits (7, vocab))."""
+        if not torch.all(input_ids[:, -1] == 29871):  # predict_action appends the empty token
+            input_ids = torch.cat([input_ids, torch.full_like(input_ids[:, :1], 29871)], dim=1)
+        out = self(input_ids, attention_mask=torch.ones_like(input_ids), pixel_values=pixel_values)
+        tokens, logits = [], []
+        for i in range(ACTION_DIM):
+            step_logits = out.logits[:, -1]
+            nxt = step_logits.argmax(-1, keepdim=True)
+            tokens.append(nxt)
+            logits.append(step_logits)
+            if i + 1 < ACTION_DIM:
+                out = self(nxt, pixel_values=pixel_values, past_key_values=compat.output_cache(out))
+        return torch.cat(tokens, dim=1)[0], torch.cat(logits, dim=0)
+
+    def predict_action(self, input_ids: torch.Tensor, pixel_values: torch.Tensor,
+                       unnorm_key: str | None = None, **kwargs) -> np.ndarray:
+        """Normalised actions in [-1, 1] (no dataset statistics for a random model)."""
+        tokens, _ = self.predict_action_tokens(input_ids, pixel_values)
+        bins = np.clip(VOCAB - 64 - tokens.cpu().numpy() - 1, 0, N_BINS - 2)
+        return self.bin_centers[bins]
+
+
+def random_pixel_values(seed: int = 0, views: int = 1, size: int = 224) -> torch.Tensor:
+    """Processor-style pixel_values (1, 6*views, size, size) from a random RGB frame."""
+    g = torch.Generator().manual_seed(seed)
+    rgb = torch.rand(views, 3, size, size, generator=g)
+    return frames_to_pixel_values(rgb)
+
+
+def frames_to_pixel_values(rgb: torch.Tensor) -> torch.Tensor:
+    """(views, 3, H, W) RGB in [0, 1] -> OpenVLA-normalised (1, 6*views, H, W)."""
+    mean = torch.tensor(IMAGENET_MEAN)[:, None, None]
+    std = torch.tensor(IMAGENET_STD)[:, None, None]
+    chans = [torch.cat([(v - mean) / std, (v - 0.5) / 0.5]) for v in rgb]
+    return torch.cat(chans)[None]
+
+
+def prompt_ids(n_text: int = 20, seed: int = 0) -> torch.Tensor:
+    """A BOS + random-text prompt (token ids below the action range)."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.cat([torch.ones(1, 1, dtype=torch.long), torch.randint(3, 31000, (1, n_text), generator=g)], dim=1)
