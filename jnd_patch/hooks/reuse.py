@@ -119,7 +119,7 @@ def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, cache: Any, x: to
         if plan.causal:  # queries are a subset of the keys: mask by absolute position
             mask = torch.arange(plan.seq_len, device=x.device)[None, :] <= kept[:, None]
         out = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
-    probs = attention_probs(q[0][:, plan.text_rows[idx]], keys[0], plan.text_pos, plan.causal)
+    probs = attention_probs(q[0][:, plan.text_rows[idx]].detach(), keys[0].detach(), plan.text_pos, plan.causal)
     plan.entropy[idx] = mean_entropy(probs)
     if idx == plan.attn_layer:
         plan.attention = probs.mean(dim=(0, 1))[vis]

@@ -1,0 +1,33 @@
+import pytest
+import torch
+
+from jnd_patch import EstimatorConfig, JNDEstimator
+from jnd_patch.tiny import TinyOpenVLA, prompt_ids, random_pixel_values
+
+
+@pytest.fixture(scope="session")
+def vla() -> TinyOpenVLA:
+    return TinyOpenVLA(seed=0)
+
+
+@pytest.fixture(scope="session")
+def estimator() -> JNDEstimator:
+    torch.manual_seed(1)
+    return JNDEstimator(EstimatorConfig(dim=64, reduction=8)).eval()
+
+
+@pytest.fixture(scope="session")
+def ids() -> torch.Tensor:
+    return prompt_ids(20, seed=0)
+
+
+@pytest.fixture(scope="session")
+def frames() -> list[torch.Tensor]:
+    """pixel_values of five different random frames."""
+    return [random_pixel_values(seed) for seed in range(5)]
+
+
+@pytest.fixture(scope="session")
+def vanilla(vla, ids, frames):
+    """Unpatched (tokens, logits) for each frame."""
+    return [vla.predict_action_tokens(ids, pv) for pv in frames]

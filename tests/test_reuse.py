@@ -1,0 +1,301 @@
+"""Stale-KV reuse on the tiny OpenVLA-shaped model: exactness, budgets, lifecycle, errors."""
+
+import pytest
+import torch
+from transformers import LlamaForCausalLM
+
+import jnd_patch
+from jnd_patch import JNDPatchError, UnsupportedModelError
+from jnd_patch import selection as sel
+from jnd_patch.tiny import TinyOpenVLA, frames_to_pixel_values, tiny_llama_config
+
+ATOL = 1e-5
+
+
+def run(vla, ids, pv):
+    return vla.predict_action_tokens(ids, pv)
+
+
+def test_ratio_zero_is_the_original_model(vla, ids, frames, vanilla, estimator):
+    with jnd_patch.apply(vla, estimator, policy="strict_guarded", ratio=0.0) as handle:
+        for pv, (tok0, log0) in zip(frames, vanilla):
+            tok, log = run(vla, ids, pv)
+            assert torch.equal(tok, tok0)
+            assert torch.equal(log, log0)
+            assert sum(handle.last_step.reused.values()) == 0
+
+
+@pytest.mark.parametrize("policy", ["soft", "strict_guarded"])
+@pytest.mark.parametrize("ratio", [0.3, 0.6, 0.8])
+@pytest.mark.parametrize("ranker", ["jnd", "random", "vla_cache"])
+def test_unchanged_frame_equals_unpatched(vla, ids, frames, vanilla, estimator, policy, ratio, ranker):
+    with jnd_patch.apply(vla, estimator, policy=policy, ratio=ratio, ranker=ranker) as handle:
+        tok, log = run(vla, ids, frames[0])  # full step, records the stale state
+        assert torch.allclose(log, vanilla[0][1], atol=ATOL)
+        tok, log = run(vla, ids, frames[0])  # same frame: stale KV == fresh KV
+        step = handle.last_step
+        assert max(step.reused.values()) > 0
+        if policy == "strict_guarded":
+            assert step.reused[max(step.reused)] == round(ratio * 256)
+        assert torch.equal(tok, vanilla[0][0])
+        assert torch.allclose(log, vanilla[0][1], atol=ATOL)  # all 7 decode steps
+
+
+def test_reuse_really_uses_stale_kv(vla, ids, frames, vanilla, estimator):
+    """After a frame change the reused positions carry the old frame: outputs differ."""
+    with jnd_patch.apply(vla, estimator, ratio=0.8) as handle:
+        run(vla, ids, frames[0])
+        _, log = run(vla, ids, frames[1])
+        assert max(handle.last_step.reused.values()) == round(0.8 * 256)
+        assert not torch.allclose(log, vanilla[1][1], atol=1e-3)
+
+
+def test_reused_positions_do_no_work(vla, ids, frames, estimator):
+    """From a controlled layer on, the MLP sees only the recomputed positions."""
+    seen: dict[int, int] = {}
+    layers = vla.language_model.model.layers
+    hooks = [
+        layer.mlp.register_forward_hook(lambda m, a, o, i=i: seen.setdefault(i, a[0].shape[1]))
+        for i, layer in enumerate(layers)
+    ]
+    try:
+        with jnd_patch.apply(vla, estimator, ratio=0.6, schedule="uniform") as handle:
+            run(vla, ids, frames[0])
+            seen.clear()
+            run(vla, ids, frames[0])
+            reused = handle.last_step.reused
+    finally:
+        for h in hooks:
+            h.remove()
+    seq = ids.shape[1] + 1 + 256  # prompt + empty token + visual
+    first = min(reused)
+    for i in range(len(layers)):
+        expect = seq if i < first else seq - reused[max(j for j in reused if j <= i)]
+        assert seen[i] == expect, (i, seen[i], expect)
+
+
+def test_causality_kept_under_reuse(vla, ids, frames, estimator):
+    """Changing the last prompt token changes no earlier position's logits (same selection)."""
+    ids2 = ids.clone()
+    ids2[0, -1] = 4242
+    outs, selected = [], []
+    for prompt in (ids, ids2):
+        with jnd_patch.apply(vla, estimator, ratio=0.6) as handle, torch.no_grad():
+            vla(ids, pixel_values=frames[0])
+            outs.append(vla(prompt, pixel_values=frames[0]).logits[0])
+            selected.append(handle.last_step.selected)
+    assert torch.equal(selected[0], selected[1]) and selected[0].numel() == round(0.6 * 256)
+    n = ids.shape[1] + 256  # every position before the changed token
+    assert torch.allclose(outs[0][: n - 1], outs[1][: n - 1], atol=ATOL)
+    assert not torch.allclose(outs[0][-1], outs[1][-1], atol=1e-4)
+
+
+@pytest.mark.parametrize("ratio", [0.3, 0.6, 0.9])
+def test_strict_guarded_exact_budget_and_guard(vla, ids, frames, estimator, ratio):
+    # a partially changed frame, so candidates exist but fall short
+    rgb = torch.rand(1, 3, 224, 224, generator=torch.Generator().manual_seed(7))
+    rgb2 = rgb.clone()
+    rgb2[:, :, :112] = torch.rand(1, 3, 112, 224, generator=torch.Generator().manual_seed(8))
+    seq = [frames_to_pixel_values(rgb), frames_to_pixel_values(rgb2), frames_to_pixel_values(rgb)]
+    budget = round(ratio * 256)
+    with jnd_patch.apply(vla, estimator, policy="strict_guarded", ratio=ratio) as handle:
+        run(vla, ids, seq[0])
+        for pv in seq[1:]:
+            prev_attn = handle.state.prev_attention
+            run(vla, ids, pv)
+            step = handle.last_step
+            assert step.reused[max(step.reused)] == budget
+            counts = [step.reused[i] for i in sorted(step.reused)]
+            assert counts == sorted(counts)
+            guard = sel.top_indices(prev_attn, sel.guard_size(256, budget, 0.1))
+            assert torch.equal(step.guard, guard)
+            assert guard.numel() > 0
+            assert not torch.isin(step.selected, guard).any()
+            assert step.selected.unique().numel() == budget
+
+
+def test_soft_reuses_only_candidates(vla, ids, frames, estimator):
+    rgb = torch.rand(1, 3, 224, 224, generator=torch.Generator().manual_seed(3))
+    rgb2 = rgb.clone()
+    rgb2[:, :, 100:] = 0.5
+    with jnd_patch.apply(vla, estimator, policy="soft", ratio=0.8, ranker="vla_cache") as handle:
+        run(vla, ids, frames_to_pixel_values(rgb))
+        prev_attn = handle.state.prev_attention
+        run(vla, ids, frames_to_pixel_values(rgb2))
+        step = handle.last_step
+    sim = sel.patch_similarity(rgb2[0], rgb[0], 14)
+    cand = sel.set_difference(sel.stable_set(sim, 0.996, 130), sel.top_indices(prev_attn, 120))
+    assert step.candidates == cand.numel() > 0
+    assert set(step.selected.tolist()) <= set(cand.tolist())
+    assert max(step.reused.values()) == min(cand.numel(), round(0.8 * 256))
+    assert step.fallback == 0
+
+
+def test_empty_candidate_set_does_not_crash(vla, ids, frames, vanilla, estimator):
+    with jnd_patch.apply(vla, estimator, policy="soft", ratio=0.6) as handle:
+        run(vla, ids, frames[0])
+        tok, log = run(vla, ids, frames[1])  # every patch changed: nothing is stable
+        assert handle.last_step.candidates == 0
+        assert sum(handle.last_step.reused.values()) == 0
+        assert torch.allclose(log, vanilla[1][1], atol=ATOL)
+
+
+def test_reset_makes_next_step_full(vla, ids, frames, vanilla, estimator):
+    with jnd_patch.apply(vla, estimator, ratio=0.8) as handle:
+        run(vla, ids, frames[0])
+        run(vla, ids, frames[0])
+        assert max(handle.last_step.reused.values()) > 0
+        handle.reset()
+        assert handle.last_step is None and not handle.state.kv
+        _, log = run(vla, ids, frames[1])
+        assert sum(handle.last_step.reused.values()) == 0
+        assert handle.last_step.relative_flops == 1.0
+        assert torch.allclose(log, vanilla[1][1], atol=ATOL)
+
+
+def test_remove_restores_everything(ids, frames, estimator):
+    vla = TinyOpenVLA(seed=0)
+    before = {id(m): dict(m.__dict__) for m in vla.modules()}
+    hooks_before = [(len(m._forward_pre_hooks), len(m._forward_hooks)) for m in vla.modules()]
+    ref = run(vla, ids, frames[0])
+    handle = jnd_patch.apply(vla, estimator, ratio=0.6)
+    assert "forward" in vla.language_model.model.layers[3].__dict__
+    run(vla, ids, frames[0])
+    run(vla, ids, frames[1])
+    jnd_patch.remove(vla)
+    assert not handle.active
+    for m in vla.modules():
+        assert set(m.__dict__) == set(before[id(m)]), type(m)
+        assert "forward" not in m.__dict__
+    assert hooks_before == [(len(m._forward_pre_hooks), len(m._forward_hooks)) for m in vla.modules()]
+    out = run(vla, ids, frames[0])
+    assert torch.equal(out[1], ref[1])
+    jnd_patch.apply(vla, estimator, ratio=0.6).remove()  # can be applied again
+
+
+def test_apply_twice_is_an_error(vla, estimator):
+    with jnd_patch.apply(vla, estimator):
+        with pytest.raises(JNDPatchError, match="already applied"):
+            jnd_patch.apply(vla, estimator)
+        with pytest.raises(JNDPatchError, match="already applied"):
+            jnd_patch.apply(vla.language_model, estimator, layout=jnd_patch.VisualLayout())
+    with pytest.raises(JNDPatchError, match="not applied"):
+        jnd_patch.remove(vla)
+
+
+@pytest.mark.parametrize("ratio", [-0.1, 1.0, 1.5, "0.5"])
+def test_bad_ratio(vla, estimator, ratio):
+    with pytest.raises(JNDPatchError, match=r"ratio must be in \[0, 1\)"):
+        jnd_patch.apply(vla, estimator, ratio=ratio)
+
+
+def test_bad_names(vla, estimator):
+    with pytest.raises(JNDPatchError, match="unknown policy"):
+        jnd_patch.apply(vla, estimator, policy="aggressive")
+    with pytest.raises(JNDPatchError, match="unknown ranker"):
+        jnd_patch.apply(vla, estimator, ranker="magic")
+    with pytest.raises(JNDPatchError, match="unknown option"):
+        jnd_patch.apply(vla, estimator, tua=0.9)
+    with pytest.raises(JNDPatchError, match="needs an estimator"):
+        jnd_patch.apply(vla, None, ranker="jnd")
+
+
+def test_wrong_estimator_for_model(vla):
+    wide = jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=128, reduction=8))
+    with pytest.raises(JNDPatchError, match="hidden size 64"):
+        jnd_patch.apply(vla, wide)
+    dual = jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=64, reduction=8, views=2))
+    with pytest.raises(JNDPatchError, match="2 view"):
+        jnd_patch.apply(vla, dual)
+    oft = jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=64, reduction=8, backbone="openvla-oft"))
+    with pytest.raises(JNDPatchError, match="backbone 'openvla-oft'"):
+        jnd_patch.apply(vla, oft)
+
+
+def test_batch_larger_than_one(vla, ids, frames, estimator):
+    with jnd_patch.apply(vla, estimator, ratio=0.5):
+        with pytest.raises(JNDPatchError, match="batch size 2"):
+            vla(ids.repeat(2, 1), pixel_values=frames[0].repeat(2, 1, 1, 1))
+
+
+def test_unsupported_architecture(estimator):
+    with pytest.raises(UnsupportedModelError, match="not an OpenVLA-style VLA"):
+        jnd_patch.apply(torch.nn.Linear(2, 2), estimator)
+    with pytest.raises(UnsupportedModelError, match="no Llama decoder"):
+        jnd_patch.apply(torch.nn.Linear(2, 2), estimator, layout=jnd_patch.VisualLayout())
+
+    class NotLlama(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.vision_backbone = self.projector = torch.nn.Identity()
+            self.language_model = torch.nn.Linear(2, 2)
+
+    with pytest.raises(UnsupportedModelError, match="Llama decoders"):
+        jnd_patch.apply(NotLlama(), estimator)
+
+
+def test_unsupported_transformers_version(vla, estimator, monkeypatch):
+    from packaging.version import Version
+
+    from jnd_patch.hooks import compat
+
+    monkeypatch.setattr(compat, "VERSION", Version("4.38.2"))
+    with pytest.raises(UnsupportedModelError, match="4.38.2 is not supported"):
+        jnd_patch.apply(vla, estimator)
+    monkeypatch.setattr(compat, "VERSION", Version("4.45.0"))
+    with pytest.warns(UserWarning, match="tested with transformers 4.40.1 and 5.27.1"):
+        jnd_patch.apply(vla, estimator).remove()
+
+
+def test_plain_llama_with_explicit_layout(estimator):
+    """Any Llama-based VLA: visual tokens described by a VisualLayout, frames via set_frame."""
+    torch.manual_seed(0)
+    lm = LlamaForCausalLM(tiny_llama_config()).eval()
+    layout = jnd_patch.VisualLayout(start=2, grid=(16, 16))
+    embeds = torch.randn(1, 2 + 256 + 12, 64) * 0.02
+    frame = torch.rand(3, 224, 224)
+    with torch.no_grad():
+        ref = lm(inputs_embeds=embeds).logits
+        with jnd_patch.apply(lm, estimator, ratio=0.7, layout=layout) as handle:
+            with pytest.raises(JNDPatchError, match="no camera frame"):
+                lm(inputs_embeds=embeds)
+            handle.set_frame(frame)
+            lm(inputs_embeds=embeds)
+            handle.set_frame(frame)
+            out = lm(inputs_embeds=embeds).logits
+            assert max(handle.last_step.reused.values()) == round(0.7 * 256)
+    assert torch.allclose(out, ref, atol=ATOL)
+
+
+def test_accelerate_hooked_model_keeps_working(ids, frames, estimator):
+    from accelerate.hooks import ModelHook, add_hook_to_module, remove_hook_from_module
+
+    vla = TinyOpenVLA(seed=0)
+    calls = []
+
+    class Count(ModelHook):
+        def pre_forward(self, module, *args, **kwargs):
+            calls.append(1)
+            return args, kwargs
+
+    layer = vla.language_model.model.layers[5]
+    add_hook_to_module(layer, Count())
+    ref = run(vla, ids, frames[0])
+    with jnd_patch.apply(vla, estimator, ratio=0.6):
+        n = len(calls)
+        run(vla, ids, frames[0])
+        out = run(vla, ids, frames[0])
+        assert len(calls) > n  # accelerate's hook still runs around our forward
+    assert torch.allclose(out[1], ref[1], atol=ATOL)
+    remove_hook_from_module(layer)
+    assert layer.forward.__func__ is type(layer).forward  # accelerate restored the original
+    assert torch.equal(run(vla, ids, frames[0])[1], ref[1])
+
+
+def test_relative_flops_reported(vla, ids, frames, estimator):
+    with jnd_patch.apply(vla, estimator, ratio=0.8) as handle:
+        run(vla, ids, frames[0])
+        assert handle.last_step.relative_flops == 1.0
+        run(vla, ids, frames[0])
+        rel = handle.last_step.relative_flops
+    assert 0.0 < rel < 0.8

@@ -1,0 +1,91 @@
+import pytest
+import torch
+
+from jnd_patch import selection as sel
+
+
+def test_patch_similarity_identical_and_changed():
+    a = torch.rand(3, 224, 224)
+    b = a.clone()
+    b[:, :14, :14] = torch.rand(3, 14, 14)  # change grid cell (0, 0) only
+    sim = sel.patch_similarity(a, b, 14)
+    assert sim.shape == (256,)
+    assert sim[0] < 0.99
+    assert torch.allclose(sim[1:], torch.ones(255), atol=1e-6)
+    # row-major order: cell (1, 0) is index 16
+    c = a.clone()
+    c[:, 14:28, :14] = 0
+    assert sel.patch_similarity(a, c, 14).argmin() == 16
+
+
+def test_stable_set_threshold_and_cap():
+    sim = torch.tensor([0.999, 0.5, 0.997, 0.9999, 0.996, 0.1])
+    assert sel.stable_set(sim, 0.996, 10).tolist() == [3, 0, 2, 4]
+    assert sel.stable_set(sim, 0.996, 2).tolist() == [3, 0]
+    assert sel.stable_set(sim, 1.1, 2).numel() == 0
+
+
+def test_reuse_order_soft_takes_only_candidates():
+    scores = torch.arange(10.0)
+    cand = torch.tensor([1, 2, 3])
+    order, n_safe = sel.reuse_order(scores, cand, 5, "soft", torch.tensor([], dtype=torch.long))
+    assert order.tolist() == [3, 2, 1] and n_safe == 3
+    order, _ = sel.reuse_order(scores, cand, 2, "soft", torch.tensor([], dtype=torch.long))
+    assert order.tolist() == [3, 2]
+
+
+def test_reuse_order_strict_exact_and_guarded():
+    scores = torch.arange(10.0)
+    cand = torch.tensor([1, 2])
+    guard = torch.tensor([9, 8])
+    order, n_safe = sel.reuse_order(scores, cand, 6, "strict_guarded", guard)
+    assert n_safe == 2
+    assert order.tolist() == [2, 1, 7, 6, 5, 4]  # candidates first, then fallback by score
+    assert not set(order.tolist()) & {8, 9}
+
+
+def test_empty_candidates():
+    scores = torch.rand(16)
+    empty = torch.tensor([], dtype=torch.long)
+    order, n_safe = sel.reuse_order(scores, empty, 4, "soft", empty)
+    assert order.numel() == 0 and n_safe == 0
+    order, n_safe = sel.reuse_order(scores, empty, 4, "strict_guarded", empty)
+    assert order.numel() == 4 and n_safe == 0
+
+
+@pytest.mark.parametrize("ratio", [0.0, 0.3, 0.6, 0.8, 0.9, 0.95, 0.99])
+def test_guard_rule_keeps_budget_feasible(ratio):
+    n = 256
+    budget = round(ratio * n)
+    g = sel.guard_size(n, budget, 0.1)
+    assert g + budget <= n
+    if ratio <= 0.9:
+        assert g == 25
+    scores = torch.rand(n)
+    guard = sel.top_indices(torch.rand(n), g)
+    order, _ = sel.reuse_order(scores, torch.arange(0, n, 7), budget, "strict_guarded", guard)
+    assert order.numel() == budget and not torch.isin(order, guard).any()
+
+
+def test_layer_budgets():
+    assert sel.layer_budgets(0.5, 100, [0.2, 0.1, 0.6, 1.0]) == [10, 10, 30, 50]
+    assert sel.layer_budgets(0.6, 256, [1.0, 1.0]) == [154, 154]
+    assert sel.layer_budgets(0.0, 256, [0.5, 1.0]) == [0, 0]
+
+
+def test_entropy_schedule():
+    # lower entropy -> more reuse; increases damped, never decreasing over controlled layers
+    e = torch.tensor([3.0, 2.0, 1.0, 2.5])
+    w = sel.entropy_schedule(e, [1, 2, 3], growth=0.5)
+    # reuse = 1 - norm = [0, .5, 1, .25]; damped: [0, .25, .625, .25]; cummax over [1,2,3]
+    assert w == pytest.approx([0.25 / 0.625, 1.0, 1.0])
+    assert sel.entropy_schedule(torch.ones(4), [1, 2], 0.55) == [1.0, 1.0]
+
+
+def test_attention_probs_causal():
+    q = torch.randn(2, 3, 8)
+    k = torch.randn(2, 5, 8)
+    p = sel.attention_probs(q, k, torch.tensor([0, 2, 4]), causal=True)
+    assert torch.allclose(p.sum(-1), torch.ones(2, 3))
+    assert p[:, 0, 1:].abs().max() == 0 and p[:, 1, 3:].abs().max() == 0
+    assert p[:, 2].min() > 0
