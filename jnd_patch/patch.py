@@ -2,8 +2,8 @@
 
 from __future__ import annotations
 
-import weakref
 import inspect
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from . import selection as sel
-from .errors import JNDPatchError, UnsupportedModelError
+from .errors import JNDPatchError
 from .estimators import JNDEstimator
 from .flops import relative_flops
 from .hooks import compat
@@ -299,7 +299,7 @@ class PatchHandle:
             weights = sel.entropy_schedule(st.prev_entropy, [i - c.own_from for i in c.layers], s.growth)
         counts = sel.layer_budgets(s.ratio, n_vis, weights)
         device = features.device
-        reuse = {i: order[: min(k, order.numel())].to(device) for i, k in zip(c.layers, counts)}
+        reuse = {i: order[: min(k, order.numel())].to(device) for i, k in zip(c.layers, counts, strict=True)}
         report.reused = {i: int(r.numel()) for i, r in reuse.items()}
         report.candidates = int(candidates.numel())
         report.fallback = max(0, report.reused[c.layers[-1]] - n_safe)

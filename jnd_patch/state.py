@@ -70,6 +70,7 @@ class StepPlan:
     reused: dict[int, torch.Tensor] = field(default_factory=dict)
     drop: dict[int, torch.Tensor] = field(default_factory=dict)
     text_rows: dict[int, torch.Tensor] = field(default_factory=dict)
+    rope: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # (cos, sin) at kept
     prev_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
     prev_final: torch.Tensor | None = None
     # Filled while the forward runs, committed to EpisodeState when it completes.
@@ -96,6 +97,7 @@ class StepPlan:
         positions = torch.arange(plan.seq_len, device=device)
         current = torch.empty(0, dtype=torch.long, device=device)
         kept = positions
+        rope = (plan.cos, plan.sin)
         for i in range(own_from, num_layers):
             if i in reuse_by_layer and reuse_by_layer[i].numel() > current.numel():
                 new = reuse_by_layer[i].to(device)
@@ -106,7 +108,9 @@ class StepPlan:
                 gone[current + plan.vis_start] = True
                 plan.drop[i] = ~gone[kept]
                 kept = positions[~gone]
+                rope = (plan.cos[:, kept], plan.sin[:, kept])
             plan.kept[i] = kept
+            plan.rope[i] = rope
             plan.reused[i] = current
             plan.text_rows[i] = torch.searchsorted(kept, plan.text_pos)
         return plan

@@ -18,7 +18,7 @@ def run(vla, ids, pv):
 
 def test_ratio_zero_is_the_original_model(vla, ids, frames, vanilla, estimator):
     with jnd_patch.apply(vla, estimator, policy="strict_guarded", ratio=0.0) as handle:
-        for pv, (tok0, log0) in zip(frames, vanilla):
+        for pv, (tok0, log0) in zip(frames, vanilla, strict=True):
             tok, log = run(vla, ids, pv)
             assert torch.equal(tok, tok0)
             assert torch.equal(log, log0)

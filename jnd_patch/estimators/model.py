@@ -126,7 +126,7 @@ class JNDEstimator(nn.Module):
                 f"got {tuple(tokens.shape)}"
             )
         chunks = tokens.split(cfg.tokens_per_view, dim=1)
-        return torch.cat([g(x) for g, x in zip(self.views, chunks)], dim=1)
+        return torch.cat([g(x) for g, x in zip(self.views, chunks, strict=True)], dim=1)
 
     @torch.no_grad()
     def scores(self, tokens: torch.Tensor, kind: str = "rel", eps: float = 1e-6) -> torch.Tensor:

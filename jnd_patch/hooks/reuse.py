@@ -102,7 +102,7 @@ def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, cache: Any, x: to
     k = attn.k_proj(x).view(b, n, -1, hd).transpose(1, 2)
     v = attn.v_proj(x).view(b, n, -1, hd).transpose(1, 2)
     kept = plan.kept[idx]
-    q, k = compat.apply_rotary_pos_emb(q, k, plan.cos[:, kept], plan.sin[:, kept])
+    q, k = compat.apply_rotary_pos_emb(q, k, *plan.rope[idx])
     stale_k, stale_v = plan.prev_kv.get(idx, (None, None))
     keys = _scatter_stale(k, stale_k, plan, idx)
     values = _scatter_stale(v, stale_v, plan, idx)
