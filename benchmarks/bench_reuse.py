@@ -17,20 +17,7 @@ import time
 import torch
 
 import jnd_patch
-from jnd_patch.tiny import TinyOpenVLA, frames_to_pixel_values, prompt_ids, tiny_llama_config
-
-
-def episode_frames(n: int, seed: int = 0) -> list[torch.Tensor]:
-    """A static scene with a small moving square: most patches stay stable, some change."""
-    g = torch.Generator().manual_seed(seed)
-    scene = torch.rand(1, 3, 224, 224, generator=g)
-    out = []
-    for t in range(n):
-        f = scene.clone()
-        x = 20 + 6 * t
-        f[:, :, 80:120, x : x + 40] = torch.tensor([0.9, 0.2, 0.2])[:, None, None]
-        out.append(frames_to_pixel_values(f))
-    return out
+from jnd_patch.tiny import TinyOpenVLA, moving_object_frames, prompt_ids, tiny_llama_config
 
 
 class DecoderClock:
@@ -117,7 +104,7 @@ def main() -> None:
     vla = TinyOpenVLA(cfg, vision_dim=128)
     est = jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=args.hidden, reduction=16)).eval()
     ids = prompt_ids(24)  # + empty token -> 282-token prefill, as a LIBERO prompt
-    frames = episode_frames(args.repeats + 1)
+    frames = moving_object_frames(args.repeats + 1)
     with torch.no_grad():  # warm-up
         vla.predict_action_tokens(ids, frames[0])
     settings = [("vanilla", None)] + [(f"{args.policy} {r:.1f}", r) for r in args.ratios]

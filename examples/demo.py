@@ -12,22 +12,8 @@ from __future__ import annotations
 import argparse
 import time
 
-import torch
-
 import jnd_patch
-from jnd_patch.tiny import TinyOpenVLA, frames_to_pixel_values, prompt_ids
-
-
-def episode(steps: int, seed: int = 0) -> list[torch.Tensor]:
-    """A static scene in which a small object moves a little every step."""
-    g = torch.Generator().manual_seed(seed)
-    scene = torch.rand(1, 3, 224, 224, generator=g)
-    frames = []
-    for t in range(steps):
-        f = scene.clone()
-        f[:, :, 90:130, 30 + 8 * t : 70 + 8 * t] = torch.tensor([0.9, 0.2, 0.2])[:, None, None]
-        frames.append(frames_to_pixel_values(f))
-    return frames
+from jnd_patch.tiny import TinyOpenVLA, moving_object_frames, prompt_ids
 
 
 def main() -> None:
@@ -41,7 +27,7 @@ def main() -> None:
     vla = TinyOpenVLA(seed=0)
     estimator = jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=vla.config.hidden_size, reduction=8))
     ids = prompt_ids(20)
-    frames = episode(args.steps)
+    frames = moving_object_frames(args.steps)
     print("tiny random OpenVLA-shaped model (12 layers, 256 visual tokens): its actions mean nothing\n")
 
     t0 = time.perf_counter()

@@ -150,3 +150,20 @@ def prompt_ids(n_text: int = 20, seed: int = 0) -> torch.Tensor:
     """A BOS + random-text prompt (token ids below the action range)."""
     g = torch.Generator().manual_seed(seed)
     return torch.cat([torch.ones(1, 1, dtype=torch.long), torch.randint(3, 31000, (1, n_text), generator=g)], dim=1)
+
+
+def moving_object_frames(steps: int, seed: int = 0, speed: int = 6) -> list[torch.Tensor]:
+    """pixel_values of a static random scene in which a small square moves ``speed`` px a step.
+
+    Most patches stay stable between steps and some change, as in a manipulation episode.
+    """
+    g = torch.Generator().manual_seed(seed)
+    scene = torch.rand(1, 3, 224, 224, generator=g)
+    color = torch.tensor([0.9, 0.2, 0.2])[:, None, None]
+    frames = []
+    for t in range(steps):
+        f = scene.clone()
+        x = 20 + speed * t
+        f[:, :, 80:120, x : x + 40] = color
+        frames.append(frames_to_pixel_values(f))
+    return frames
