@@ -81,6 +81,8 @@ class PatchHandle:
         self.estimator = estimator
         check_ranker(settings.ranker, estimator)
         self._check_estimator()
+        if estimator is not None:  # scores are computed next to the features, in the estimator's dtype
+            estimator.to(next(self.decoder.parameters()).device).eval()
         self._cfg = self._resolve_layers()
         self.state = EpisodeState()
         self.last_step: StepReport | None = None

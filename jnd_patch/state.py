@@ -53,7 +53,7 @@ class StepPlan:
     For every layer ``i >= own_from`` the layer runs the plugin's own path: ``kept[i]``
     are the absolute positions still in the hidden-state sequence, ``reused[i]`` the
     visual indices whose K/V come from the previous step. ``drop[i]`` (controlled layers
-    only) selects, within the previous layer's kept positions, those that stay.
+    only) indexes, within the previous layer's kept positions, those that stay.
     """
 
     seq_len: int
@@ -106,7 +106,7 @@ class StepPlan:
                 current = torch.sort(new).values
                 gone = torch.zeros(plan.seq_len, dtype=torch.bool, device=device)
                 gone[current + plan.vis_start] = True
-                plan.drop[i] = ~gone[kept]
+                plan.drop[i] = torch.nonzero(~gone[kept]).flatten()
                 kept = positions[~gone]
                 rope = (plan.cos[:, kept], plan.sin[:, kept])
             plan.kept[i] = kept

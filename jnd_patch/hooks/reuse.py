@@ -60,7 +60,7 @@ def attention_forward(attn: nn.Module, idx: int):
 
 def _layer_step(layer: nn.Module, idx: int, plan: StepPlan, hidden: torch.Tensor, kwargs: dict) -> Any:
     if idx in plan.drop:
-        hidden = hidden[:, plan.drop[idx]]
+        hidden = hidden.index_select(1, plan.drop[idx])
     residual = hidden
     attn_out = layer.self_attn(
         layer.input_layernorm(hidden), jnd_plan=plan, jnd_cache=compat.find_cache(kwargs)
@@ -77,8 +77,8 @@ def _restore_layout(plan: StepPlan, hidden: torch.Tensor) -> torch.Tensor:
     kept, reused = plan.kept[plan.last_layer], plan.reused[plan.last_layer]
     if reused.numel():
         full = hidden.new_empty(hidden.shape[0], plan.seq_len, hidden.shape[-1])
-        full[:, kept] = hidden
-        full[:, plan.vis_start + reused] = plan.prev_final[:, reused].to(hidden.dtype)
+        full.index_copy_(1, kept, hidden)
+        full.index_copy_(1, plan.vis_start + reused, plan.prev_final.index_select(1, reused).to(hidden.dtype))
         hidden = full
     plan.final_visual = hidden[:, plan.vis_start : plan.vis_start + plan.num_visual].detach()
     return hidden
@@ -90,8 +90,8 @@ def _scatter_stale(fresh: torch.Tensor, stale: torch.Tensor, plan: StepPlan, idx
     if not reused.numel():
         return fresh
     full = fresh.new_empty(fresh.shape[0], fresh.shape[1], plan.seq_len, fresh.shape[-1])
-    full[:, :, plan.kept[idx]] = fresh
-    full[:, :, plan.vis_start + reused] = stale[:, :, reused].to(fresh.dtype)
+    full.index_copy_(2, plan.kept[idx], fresh)
+    full.index_copy_(2, plan.vis_start + reused, stale.index_select(2, reused).to(fresh.dtype))
     return full
 
 
