@@ -299,3 +299,20 @@ def test_relative_flops_reported(vla, ids, frames, estimator):
         run(vla, ids, frames[0])
         rel = handle.last_step.relative_flops
     assert 0.0 < rel < 0.8
+
+
+def test_hf_generate_drives_the_patch(vla, ids, frames, estimator):
+    """transformers' own generate (1 prefill + one-token steps on its cache), as OpenVLA's predict_action."""
+    prompt = torch.cat([ids, torch.full_like(ids[:, :1], 29871)], dim=1)
+    with torch.no_grad():
+        embeds = vla.embed(prompt, frames[0])
+    kwargs = dict(inputs_embeds=embeds, attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long),
+                  max_new_tokens=7, min_new_tokens=7, do_sample=False, pad_token_id=0)
+    ref = vla.language_model.generate(**kwargs)
+    with jnd_patch.apply(vla, estimator, ratio=0.6) as handle:
+        for _ in range(2):
+            handle.set_frame(handle.layout.frames(frames[0]))
+            out = vla.language_model.generate(**kwargs)
+        assert handle.last_step.reused[max(handle.last_step.reused)] == round(0.6 * 256)
+    assert out.shape[-1] >= 7
+    assert torch.equal(out, ref)
