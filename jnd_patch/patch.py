@@ -248,11 +248,11 @@ class PatchHandle:
         report = StepReport(step=st.step, policy=s.policy, ranker=s.ranker, num_visual=n_vis,
                             reused={i: 0 for i in c.layers})
         self.last_step = report
-        frames = self._current_frames()
-        self._frames_now = frames
         if s.ratio == 0:
             report.note = "ratio 0: original forward"
             return None
+        frames = self._current_frames()
+        self._frames_now = frames
         if frames is None:
             raise JNDPatchError(
                 "no camera frame for this step: call the model with pixel_values, or "

@@ -71,6 +71,7 @@ class StepPlan:
     drop: dict[int, torch.Tensor] = field(default_factory=dict)
     text_rows: dict[int, torch.Tensor] = field(default_factory=dict)
     rope: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # (cos, sin) at kept
+    mask: dict[int, torch.Tensor | None] = field(default_factory=dict)  # causal mask kept x all, if ragged
     prev_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
     prev_final: torch.Tensor | None = None
     # Filled while the forward runs, committed to EpisodeState when it completes.
@@ -97,7 +98,7 @@ class StepPlan:
         positions = torch.arange(plan.seq_len, device=device)
         current = torch.empty(0, dtype=torch.long, device=device)
         kept = positions
-        rope = (plan.cos, plan.sin)
+        rope, mask = (plan.cos, plan.sin), None
         for i in range(own_from, num_layers):
             if i in reuse_by_layer and reuse_by_layer[i].numel() > current.numel():
                 new = reuse_by_layer[i].to(device)
@@ -109,8 +110,10 @@ class StepPlan:
                 plan.drop[i] = torch.nonzero(~gone[kept]).flatten()
                 kept = positions[~gone]
                 rope = (plan.cos[:, kept], plan.sin[:, kept])
+                mask = positions[None, :] <= kept[:, None] if plan.causal else None
             plan.kept[i] = kept
             plan.rope[i] = rope
+            plan.mask[i] = mask
             plan.reused[i] = current
             plan.text_rows[i] = torch.searchsorted(kept, plan.text_pos)
         return plan

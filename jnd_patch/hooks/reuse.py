@@ -101,7 +101,6 @@ def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, cache: Any, x: to
     q = attn.q_proj(x).view(b, n, -1, hd).transpose(1, 2)
     k = attn.k_proj(x).view(b, n, -1, hd).transpose(1, 2)
     v = attn.v_proj(x).view(b, n, -1, hd).transpose(1, 2)
-    kept = plan.kept[idx]
     q, k = compat.apply_rotary_pos_emb(q, k, *plan.rope[idx])
     stale_k, stale_v = plan.prev_kv.get(idx, (None, None))
     keys = _scatter_stale(k, stale_k, plan, idx)
@@ -114,11 +113,8 @@ def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, cache: Any, x: to
     keys, values = compat.repeat_kv(keys, groups), compat.repeat_kv(values, groups)
     if n == plan.seq_len:
         out = F.scaled_dot_product_attention(q, keys, values, is_causal=plan.causal)
-    else:
-        mask = None
-        if plan.causal:  # queries are a subset of the keys: mask by absolute position
-            mask = torch.arange(plan.seq_len, device=x.device)[None, :] <= kept[:, None]
-        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
+    else:  # queries are a subset of the keys: causal mask by absolute position, built once per plan
+        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=plan.mask[idx])
     probs = attention_probs(q[0][:, plan.text_rows[idx]].detach(), keys[0].detach(), plan.text_pos, plan.causal)
     plan.entropy[idx] = mean_entropy(probs)
     if idx == plan.attn_layer:
