@@ -130,6 +130,11 @@ class PatchHandle:
         self.plan = None
 
     @property
+    def last_frames(self) -> torch.Tensor | None:
+        """(views, 3, H, W) RGB in [0, 1] of the last planned step (None at ratio 0)."""
+        return self._frames_now
+
+    @property
     def active(self) -> bool:
         return bool(self._patches)
 
@@ -288,7 +293,8 @@ class PatchHandle:
             stable.append(sel.stable_set(sim, s.tau, c.k_stable) + v * per_view)
             protected.append(sel.top_indices(prev_attn[v * per_view:(v + 1) * per_view], c.k_protect) + v * per_view)
         similarity = torch.cat(sims)
-        candidates = sel.set_difference(torch.cat(stable), torch.cat(protected))
+        protected = torch.cat(protected)
+        candidates = sel.set_difference(torch.cat(stable), protected)
         budget = round(s.ratio * n_vis)
         guard = prev_attn.new_empty(0, dtype=torch.long)
         if s.policy == "strict_guarded":
@@ -307,6 +313,8 @@ class PatchHandle:
         report.fallback = max(0, report.reused[c.layers[-1]] - n_safe)
         report.selected = reuse[c.layers[-1]].cpu()
         report.guard = guard.cpu()
+        report.protected = protected.cpu()
+        report.scores = scores.detach().float().cpu()
         return reuse
 
 

@@ -23,6 +23,8 @@ class StepReport:
     note: str = ""
     selected: torch.Tensor | None = None  # visual indices compressed at the deepest layer
     guard: torch.Tensor | None = None  # visual indices that could not be compressed
+    protected: torch.Tensor | None = None  # visual indices protected by attention (never candidates)
+    scores: torch.Tensor | None = None  # (N,) the ranker's order score, higher = compressed first
 
 
 @dataclass
