@@ -37,10 +37,11 @@ class VisualLayout:
     pixel_mean: tuple[float, float, float] = IMAGENET_MEAN
     pixel_std: tuple[float, float, float] = IMAGENET_STD
     backbone: str = "custom"
+    action_slots: int = 0  # parallel decoding (OFT): action-slot queries start the trailing block
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "grid", tuple(int(g) for g in self.grid))
-        if self.start < 0 or self.views < 1 or min(self.grid) < 1:
+        if self.start < 0 or self.views < 1 or min(self.grid) < 1 or not 0 <= self.action_slots <= self.text_end_offset:
             raise UnsupportedModelError(f"invalid VisualLayout {self}")
         if self.image_size % self.grid[0] or self.image_size % self.grid[1]:
             raise UnsupportedModelError(
@@ -71,6 +72,11 @@ class VisualLayout:
                 f"(visual tokens end at {self.end}); check the VisualLayout"
             )
         return torch.arange(lo, hi, device=device)
+
+    def action_positions(self, seq_len: int, device: torch.device | None = None) -> torch.Tensor:
+        """Sequence positions of the action-slot queries (empty for autoregressive decoding)."""
+        lo = seq_len - self.text_end_offset
+        return torch.arange(lo, lo + self.action_slots, device=device)
 
     def frames(self, pixel_values: torch.Tensor) -> torch.Tensor:
         """Recover (views, 3, H, W) RGB frames in [0, 1] from processor-normalised pixels.
