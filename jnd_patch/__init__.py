@@ -3,7 +3,7 @@
 from .errors import EstimatorFileError, JNDPatchError, UnsupportedModelError
 from .estimators import EstimatorConfig, JNDEstimator, load_estimator, save_estimator
 from .layout import VisualLayout
-from .patch import PatchHandle, ReuseSettings, apply, remove
+from .patch import PatchHandle, PatchSettings, apply, remove
 from .state import StepReport
 
 __version__ = "0.1.0"
@@ -14,7 +14,7 @@ __all__ = [
     "JNDEstimator",
     "JNDPatchError",
     "PatchHandle",
-    "ReuseSettings",
+    "PatchSettings",
     "StepReport",
     "UnsupportedModelError",
     "VisualLayout",

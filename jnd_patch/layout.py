@@ -1,11 +1,24 @@
 """Where the visual tokens sit in a VLA's decoder sequence, and how to find them.
 
 OpenVLA-style models are recognised by duck typing; any other Llama-based VLA is
-described explicitly with a :class:`VisualLayout`.
+described explicitly with a :class:`VisualLayout`. Recognition order (first wins):
+
+1. ``layout=`` passed to ``jnd_patch.apply``;
+2. a ``VisualLayout`` the model declares in its ``jnd_layout`` attribute (the adapters
+   of ``jnd_patch.adapters`` set it on the checkpoints they load, with the exact
+   proprio / action-chunk configuration);
+3. OpenVLA-OFT by duck typing: an OpenVLA-style model whose class has OFT's
+   parallel-decoding helper ``_prepare_input_for_action_prediction`` (absent from the
+   original OpenVLA code). Layout ``[BOS][views x grid][proprio][prompt][slots][</s>]``,
+   bidirectional, slots = ``NUM_ACTIONS_CHUNK * ACTION_DIM`` of the model's code module
+   (8 x 7 = 56 for LIBERO); a proprio token is assumed (OFT's LIBERO and ALOHA set-ups):
+   declare ``jnd_layout`` for a checkpoint run without one;
+4. OpenVLA by duck typing (``vision_backbone`` + ``projector`` + ``language_model``).
 """
 
 from __future__ import annotations
 
+import sys
 from dataclasses import dataclass
 
 import torch
@@ -16,6 +29,8 @@ from .errors import UnsupportedModelError
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 REFERENCE_DEPTH = 32  # the layer indices of the paper's defaults are for Llama-2-7B
+OFT_CHUNK, OFT_ACTION_DIM = 8, 7  # OpenVLA-OFT's LIBERO constants (prismatic.vla.constants)
+LAYOUT_ATTR = "jnd_layout"  # a model may declare its own VisualLayout here
 
 
 @dataclass(frozen=True)
@@ -135,7 +150,7 @@ def resolve_model(model: nn.Module, layout: VisualLayout | None) -> ResolvedMode
                 f"{type(model).__name__}.language_model is {type(lm).__name__}; jnd-patch patches "
                 "Llama decoders (LlamaForCausalLM) only"
             )
-        return ResolvedModel(model, lm.model, layout or openvla_layout(model))
+        return ResolvedModel(model, lm.model, layout or declared_layout(model) or openvla_layout(model))
     if layout is None:
         raise UnsupportedModelError(
             f"{type(model).__name__} is not an OpenVLA-style VLA (vision_backbone + projector + "
@@ -158,6 +173,30 @@ def resolve_model(model: nn.Module, layout: VisualLayout | None) -> ResolvedMode
     )
 
 
+def declared_layout(model: nn.Module) -> VisualLayout | None:
+    """The ``VisualLayout`` a model declares in its ``jnd_layout`` attribute, if any."""
+    lay = getattr(model, LAYOUT_ATTR, None)
+    if lay is not None and not isinstance(lay, VisualLayout):
+        raise UnsupportedModelError(
+            f"{type(model).__name__}.{LAYOUT_ATTR} is a {type(lay).__name__}, not a jnd_patch.VisualLayout; "
+            f"set it to a VisualLayout or delete the attribute"
+        )
+    return lay
+
+
+def is_openvla_oft(model: nn.Module) -> bool:
+    """OpenVLA-OFT's modeling code (parallel decoding) has this helper; the original OpenVLA has not."""
+    return callable(getattr(type(model), "_prepare_input_for_action_prediction", None))
+
+
+def oft_layout(views: int = 2, grid: tuple[int, int] = (16, 16), proprio: bool = True,
+               action_slots: int = OFT_CHUNK * OFT_ACTION_DIM) -> VisualLayout:
+    """``[BOS][views x grid][proprio?][prompt ... 29871][action_slots zeroed slots][</s>]``, bidirectional."""
+    return VisualLayout(start=1, grid=grid, views=views, text_start_offset=int(proprio),
+                        text_end_offset=action_slots + 1, action_slots=action_slots, bidirectional=True,
+                        backbone="openvla_oft")
+
+
 def openvla_layout(model: nn.Module) -> VisualLayout:
     """Layout of an OpenVLA-style model: visual tokens right after BOS, one grid per image."""
     backbone = model.vision_backbone
@@ -168,4 +207,8 @@ def openvla_layout(model: nn.Module) -> VisualLayout:
     side = int(round(n**0.5))
     if side * side != n:
         raise UnsupportedModelError(f"vision backbone yields {n} patches per image, not a square grid")
+    if is_openvla_oft(model):
+        code = sys.modules.get(type(model).__module__)  # OFT's constants, imported by its modeling code
+        slots = int(getattr(code, "NUM_ACTIONS_CHUNK", OFT_CHUNK)) * int(getattr(code, "ACTION_DIM", OFT_ACTION_DIM))
+        return oft_layout(views, (side, side), proprio=True, action_slots=slots)
     return VisualLayout(start=1, grid=(side, side), views=views, backbone="openvla")

@@ -15,21 +15,29 @@ from .errors import JNDPatchError
 from .estimators import JNDEstimator
 from .flops import relative_flops
 from .hooks import compat
+from .hooks.forwards import attention_forward, layer_forward
 from .hooks.install import ForwardPatch, replace_forward
-from .hooks.reuse import attention_forward, layer_forward
 from .layout import VisualLayout, resolve_model, scale_layer, scale_layers
-from .rankers import RankInputs, check_ranker, rank
-from .state import EpisodeState, StepPlan, StepReport
+from .rankers import NEEDS_ATTENTION, RankInputs, check_ranker, rank
+from .state import DecodeContext, EpisodeState, StepPlan, StepReport
 
 SCHEDULES = ("vla_cache", "uniform")
+PRUNING = "budgeted"
+ALL_POLICIES = (*sel.POLICIES, PRUNING)
 _PATCHED: weakref.WeakKeyDictionary[nn.Module, PatchHandle] = weakref.WeakKeyDictionary()
 
 
 @dataclass(frozen=True)
-class ReuseSettings:
-    """Stale-KV reuse options. Layer indices are for a 32-layer backbone (scaled otherwise).
+class PatchSettings:
+    """Compression options. Layer indices are for a 32-layer backbone (scaled otherwise).
 
-    ``k_stable`` / ``k_protect`` are per 256-token view and scale with the view size.
+    KV reuse (``soft`` / ``strict_guarded``): ``layers``, ``schedule``, ``attn_layer``,
+    ``guard_fraction``, ``growth``. Pruning (``budgeted``): ``prune_layer``,
+    ``prune_first_step`` (prune by score alone when no previous step exists; Algorithm 2
+    itself does not prune then). Both: ``tau``, ``k_stable`` / ``k_protect`` (per 256-token
+    view, scaled with the view size; ``k_protect`` is K_a for pruning) and
+    ``compress_views`` (view indices that may be compressed, e.g. ``(0,)`` = primary only;
+    None = all).
     """
 
     policy: str = "strict_guarded"
@@ -38,41 +46,55 @@ class ReuseSettings:
     schedule: str = "vla_cache"
     layers: tuple[int, ...] = (2, 6, 9, 11)
     attn_layer: int = 15
+    prune_layer: int = 3
+    prune_first_step: bool = False
     tau: float = 0.996
     k_stable: int = 130
     k_protect: int = 120
     guard_fraction: float = 0.1
     growth: float = 0.55
+    compress_views: tuple[int, ...] | None = None
     seed: int = 0
     scale_layers: bool = True
 
     def __post_init__(self) -> None:
-        if self.policy not in sel.POLICIES:
-            raise JNDPatchError(f"unknown policy {self.policy!r}; use one of {sel.POLICIES}")
+        if self.policy not in ALL_POLICIES:
+            raise JNDPatchError(f"unknown policy {self.policy!r}; use one of {ALL_POLICIES}")
         if not isinstance(self.ratio, (int, float)) or not 0.0 <= float(self.ratio) < 1.0:
             raise JNDPatchError(f"ratio must be in [0, 1), got {self.ratio!r}")
         if self.schedule not in SCHEDULES:
             raise JNDPatchError(f"unknown schedule {self.schedule!r}; use one of {SCHEDULES}")
         if not self.layers:
             raise JNDPatchError("layers must name at least one controlled decoder layer")
+        if self.compress_views is not None:
+            object.__setattr__(self, "compress_views", tuple(sorted(set(int(v) for v in self.compress_views))))
+            if not self.compress_views:
+                raise JNDPatchError("compress_views must name at least one view (or be None for all)")
+
+    @property
+    def pruning(self) -> bool:
+        return self.policy == PRUNING
 
 
 @dataclass
 class _Resolved:
     layers: tuple[int, ...]
     attn_layer: int
+    prune_layer: int
+    rank_layer: int
     own_from: int
     num_layers: int
     hidden: int
     intermediate: int
     k_stable: int
     k_protect: int
+    views: tuple[int, ...]
 
 
 class PatchHandle:
     """Returned by :func:`apply`; also a context manager that removes the patch on exit."""
 
-    def __init__(self, model: nn.Module, estimator: JNDEstimator | None, settings: ReuseSettings,
+    def __init__(self, model: nn.Module, estimator: JNDEstimator | None, settings: PatchSettings,
                  layout: VisualLayout | None) -> None:
         compat.check_version()
         resolved = resolve_model(model, layout)
@@ -155,11 +177,13 @@ class PatchHandle:
                 f"{type(est).__name__}"
             )
         cfg, hidden = est.config, self.decoder.config.hidden_size
+        views = lay.views if self.settings.compress_views is None else len(self.settings.compress_views)
         problems = []
         if cfg.dim != hidden:
             problems.append(f"feature width {cfg.dim} != model hidden size {hidden}")
-        if cfg.views != lay.views or cfg.grid != lay.grid:
-            problems.append(f"{cfg.views} view(s) of grid {cfg.grid} != model's {lay.views} of {lay.grid}")
+        if cfg.views != views or cfg.grid != lay.grid:
+            problems.append(f"{cfg.views} view(s) of grid {cfg.grid} != the {views} compressed view(s) of grid "
+                            f"{lay.grid} (model has {lay.views})")
         if lay.backbone != "custom" and cfg.backbone not in (lay.backbone, "custom"):
             problems.append(f"trained for backbone {cfg.backbone!r}, model is {lay.backbone!r}")
         if problems:
@@ -172,14 +196,23 @@ class PatchHandle:
         s, n = self.settings, len(self.decoder.layers)
         if s.scale_layers:
             layers, attn_layer = scale_layers(s.layers, n), scale_layer(s.attn_layer, n)
+            prune_layer = scale_layer(s.prune_layer, n)
         else:
-            layers, attn_layer = tuple(sorted(set(s.layers))), s.attn_layer
-        if not all(0 < i < n for i in (*layers, attn_layer)):
-            raise JNDPatchError(f"layer indices {layers} / attn_layer {attn_layer} outside 1..{n - 1}")
+            layers, attn_layer, prune_layer = tuple(sorted(set(s.layers))), s.attn_layer, s.prune_layer
+        if not all(0 < i < n for i in (*layers, attn_layer, prune_layer)):
+            raise JNDPatchError(
+                f"layer indices {layers} / attn_layer {attn_layer} / prune_layer {prune_layer} outside 1..{n - 1}"
+            )
+        views = s.compress_views if s.compress_views is not None else tuple(range(self.layout.views))
+        if not all(0 <= v < self.layout.views for v in views):
+            raise JNDPatchError(f"compress_views {views} outside the model's views 0..{self.layout.views - 1}")
+        first = prune_layer if s.pruning else layers[0]
+        rank_layer = first - 1 if s.ranker in NEEDS_ATTENTION else -1
+        own_from = 0 if s.pruning else min(layers[0], attn_layer, *([rank_layer] if rank_layer >= 0 else []))
         scale = self.layout.tokens_per_view / 256
         cfg = self.decoder.config
-        return _Resolved(layers, attn_layer, min(layers[0], attn_layer), n, cfg.hidden_size,
-                         cfg.intermediate_size, round(s.k_stable * scale), round(s.k_protect * scale))
+        return _Resolved(layers, attn_layer, prune_layer, rank_layer, own_from, n, cfg.hidden_size,
+                         cfg.intermediate_size, round(s.k_stable * scale), round(s.k_protect * scale), views)
 
     def _install(self) -> None:
         get_plan = lambda: self.plan  # noqa: E731
@@ -205,34 +238,48 @@ class PatchHandle:
         embeds = kwargs.get("inputs_embeds")
         ids = kwargs.get("input_ids", args[0] if args else None)
         x = embeds if embeds is not None else ids
-        if x is None or x.shape[1] < self.layout.end:
-            return  # a decode step: the original layers run it on the full cache
+        if x is None:
+            return
+        cache = compat.find_cache(kwargs)
+        if x.shape[1] < self.layout.end:  # a decode step
+            self.plan = self._plan_decode(x, cache, kwargs)
+            return
         if x.shape[0] != 1:
             raise JNDPatchError(
-                f"batch size {x.shape[0]} is not supported: stale-KV reuse keeps one episode's state; "
+                f"batch size {x.shape[0]} is not supported: the patch keeps one episode's state; "
                 "run one observation per call (batch size 1)"
             )
-        if compat.cache_length(compat.find_cache(kwargs)):
+        if compat.cache_length(cache):
             raise JNDPatchError("a prefill with visual tokens must start from an empty KV cache")
-        mask = kwargs.get("attention_mask")
-        if mask is not None and mask.dim() == 2 and not bool(mask.all()):
-            raise JNDPatchError("padded inputs are not supported; pass an all-ones attention_mask")
+        _check_unpadded(kwargs.get("attention_mask"))
         if embeds is None:
             embeds = self.decoder.embed_tokens(ids)
         self._in_prefill = True
+        self.state.decode = None
+        self.state.close_action_attention()
         self.plan = self._plan_step(embeds, kwargs.get("position_ids"))
 
     def _after_decoder(self, module: nn.Module, args: tuple, kwargs: dict, output: Any) -> None:
         plan, self.plan = self.plan, None
+        st = self.state
+        if plan is not None:
+            st.add_action_attention(plan.action_sum, plan.action_count)
+        if plan is not None and not plan.prefill:
+            st.decode.total = plan.seq_len
+            st.decode.key_pos = torch.cat([st.decode.key_pos, plan.kept[0]])
+            return
         if not self._in_prefill:
             return
         self._in_prefill = False
-        st = self.state
-        if plan is not None and plan.new_kv:  # the own path ran: commit what the next step reuses
+        if plan is not None and plan.new_kv:  # KV reuse: commit what the next step reuses
             st.kv = plan.new_kv
             st.prev_attention = plan.attention
             st.prev_entropy = torch.stack([plan.entropy[i] for i in sorted(plan.entropy)])
             st.final_visual = plan.final_visual
+        if plan is not None:
+            st.prev_rank_rows = plan.rank_rows
+        if plan is not None and plan.pruned is not None:  # its decode steps record action attention
+            st.decode = DecodeContext(self._cfg.prune_layer, plan.seq_len, plan.kept[plan.last_layer])
         st.prev_frames = self._frames_now
         st.step += 1
 
@@ -247,11 +294,30 @@ class PatchHandle:
             return frames
         return None
 
+    def _plan_decode(self, x: torch.Tensor, cache: Any, kwargs: dict) -> StepPlan | None:
+        """Decode steps after a pruned prefill run the plugin's path; all others the original."""
+        ctx = self.state.decode
+        if ctx is None or cache is None or compat.cache_length(cache) != ctx.total:
+            return None
+        _check_unpadded(kwargs.get("attention_mask"))
+        n = x.shape[1]
+        positions = kwargs.get("position_ids")
+        positions = positions[0] if positions is not None else torch.arange(ctx.total, ctx.total + n,
+                                                                            device=x.device)
+        like = x if x.is_floating_point() else self.decoder.embed_tokens.weight[:1][None]
+        cos, sin = compat.rotary_cos_sin(self.decoder, like, positions[None])
+        lay = self.layout
+        return StepPlan.build_decode(
+            context=ctx, positions=positions, num_layers=self._cfg.num_layers, seq_len=ctx.total + n,
+            vis_start=lay.start, num_visual=lay.num_visual, causal=not lay.bidirectional, attn_layer=-1,
+            text_pos=positions[:0], cos=cos, sin=sin,
+        )
+
     def _plan_step(self, embeds: torch.Tensor, position_ids: torch.Tensor | None) -> StepPlan | None:
         s, c, lay, st = self.settings, self._cfg, self.layout, self.state
         seq_len, n_vis = embeds.shape[1], lay.num_visual
         report = StepReport(step=st.step, policy=s.policy, ranker=s.ranker, num_visual=n_vis,
-                            reused={i: 0 for i in c.layers})
+                            reused={} if s.pruning else {i: 0 for i in c.layers})
         self.last_step = report
         if s.ratio == 0:
             report.note = "ratio 0: original forward"
@@ -266,56 +332,131 @@ class PatchHandle:
         if position_ids is None:
             position_ids = torch.arange(seq_len, device=embeds.device)[None]
         cos, sin = compat.rotary_cos_sin(self.decoder, embeds, position_ids)
+        device = embeds.device
         common = dict(seq_len=seq_len, vis_start=lay.start, num_visual=n_vis, causal=not lay.bidirectional,
-                      attn_layer=c.attn_layer, text_pos=lay.text_positions(seq_len, embeds.device),
-                      cos=cos, sin=sin, prev_kv=st.kv, prev_final=st.final_visual)
-        reuse: dict[int, torch.Tensor] = {}
-        if not st.has_history:
+                      attn_layer=c.attn_layer, rank_layer=c.rank_layer,
+                      text_pos=lay.text_positions(seq_len, device), cos=cos, sin=sin, device=device,
+                      num_layers=c.num_layers)
+        features = embeds[0, lay.start : lay.end]
+        history = st.has_history(s.pruning)
+        if not history:
             report.note = "full computation (no previous step)"
+        if s.pruning:
+            pruned = features.new_empty(0, dtype=torch.long)
+            if history or s.prune_first_step:
+                pruned = self._select_pruned(features, frames, report, history)
+            action_pos = lay.action_positions(seq_len, device) if lay.action_slots else position_ids[0, -1:]
+            plan = StepPlan.build_pruned(pruned=pruned, prune_layer=c.prune_layer, action_pos=action_pos,
+                                         attn_layer=-1, **{k: v for k, v in common.items() if k != "attn_layer"})
         else:
-            reuse = self._select(embeds[0, lay.start:lay.end], frames, report)
-        plan = StepPlan.build(reuse_by_layer=reuse, num_layers=c.num_layers, own_from=c.own_from,
-                              device=embeds.device, **common)
+            reuse = self._select_reused(features, frames, report) if history else {}
+            plan = StepPlan.build(reuse_by_layer=reuse, own_from=c.own_from, prev_kv=st.kv,
+                                  prev_final=st.final_visual, **common)
         report.relative_flops = relative_flops(plan.tokens_per_layer(c.num_layers), seq_len,
                                                c.hidden, c.intermediate)
         return plan
 
-    def _select(self, features: torch.Tensor, frames: torch.Tensor, report: StepReport) -> dict[int, torch.Tensor]:
-        """Algorithm 1: candidates, scores, budgets -> reuse set per controlled layer."""
+    def _candidates(self, frames: torch.Tensor, attention: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Stable set minus attention-protected set, per compressed view (eq. 11 / Alg. 1-2)."""
         s, c, lay, st = self.settings, self._cfg, self.layout, self.state
-        n_vis, per_view = lay.num_visual, lay.tokens_per_view
+        per_view = lay.tokens_per_view
         prev_frames = st.prev_frames.to(frames.device)
+        attention = attention.float().to(frames.device)
         sims, stable, protected = [], [], []
-        prev_attn = st.prev_attention.float().to(frames.device)
         for v in range(lay.views):
             sim = sel.patch_similarity(frames[v], prev_frames[v], lay.patch)
             sims.append(sim)
-            stable.append(sel.stable_set(sim, s.tau, c.k_stable) + v * per_view)
-            protected.append(sel.top_indices(prev_attn[v * per_view:(v + 1) * per_view], c.k_protect) + v * per_view)
-        similarity = torch.cat(sims)
-        protected = torch.cat(protected)
-        candidates = sel.set_difference(torch.cat(stable), protected)
-        budget = round(s.ratio * n_vis)
-        guard = prev_attn.new_empty(0, dtype=torch.long)
+            if v in c.views:
+                stable.append(sel.stable_set(sim, s.tau, c.k_stable) + v * per_view)
+                protected.append(sel.top_indices(attention[v * per_view : (v + 1) * per_view], c.k_protect)
+                                 + v * per_view)
+        protected_all = torch.cat(protected)
+        return torch.cat(sims), sel.set_difference(torch.cat(stable), protected_all), protected_all
+
+    def _scores(self, features: torch.Tensor, similarity: torch.Tensor | None, kind: str,
+                report: StepReport) -> torch.Tensor:
+        """Ranker scores over all N visual tokens; views not compressed get -inf."""
+        c, lay, n_vis = self._cfg, self.layout, self.layout.num_visual
+        per_view = lay.tokens_per_view
+        idx = torch.cat([torch.arange(v * per_view, (v + 1) * per_view) for v in c.views]).to(features.device)
+        rows = self.state.prev_rank_rows
+        sub = lambda t: None if t is None else t.to(features.device)[..., idx]  # noqa: E731
+        if similarity is None:
+            similarity = features.new_ones(n_vis)
+        inputs = RankInputs(features=features[idx], similarity=similarity[idx].float(), estimator=self.estimator,
+                            score_kind=kind, generator=self._rng, budget=round(self.settings.ratio * idx.numel()),
+                            last_row=sub(rows.get("last_row")), text_rows=sub(rows.get("text_rows")), notes=[])
+        scores = torch.full((n_vis,), float("-inf"), device=features.device)
+        scores[idx] = rank(self.settings.ranker, inputs).to(features.device).float()
+        if inputs.notes:
+            report.note = "; ".join(filter(None, [report.note, *inputs.notes]))
+        return scores
+
+    def _blocked(self, device: torch.device) -> torch.Tensor:
+        """Visual indices of the views that are never compressed."""
+        per_view = self.layout.tokens_per_view
+        out = [torch.arange(v * per_view, (v + 1) * per_view) for v in range(self.layout.views)
+               if v not in self._cfg.views]
+        return torch.cat(out).to(device) if out else torch.empty(0, dtype=torch.long, device=device)
+
+    def _budget(self) -> int:
+        return round(self.settings.ratio * len(self._cfg.views) * self.layout.tokens_per_view)
+
+    def _select_pruned(self, features: torch.Tensor, frames: torch.Tensor, report: StepReport,
+                       history: bool) -> torch.Tensor:
+        """Algorithm 2 / eq. 12: TopK of the safe candidates by abs score, then filled by score."""
+        device = features.device
+        budget, blocked = self._budget(), self._blocked(device)
+        if history:
+            similarity, candidates, protected = self._candidates(frames, self.state.prev_action_attention)
+        else:  # opt-in first step: no temporal cue, every compressible position is a candidate
+            similarity, protected = None, blocked[:0]
+            candidates = sel.set_difference(torch.arange(self.layout.num_visual, device=device), blocked)
+            report.note = "first step: pruned by score alone (prune_first_step=True)"
+        scores = self._scores(features, similarity, "abs", report)
+        pruned, n_safe = sel.prune_order(scores, candidates, budget, blocked)
+        report.pruned = int(pruned.numel())
+        report.candidates = int(candidates.numel())
+        report.fallback = report.pruned - n_safe
+        report.selected, report.protected = pruned.cpu(), protected.cpu()
+        report.guard = blocked.cpu()
+        report.scores = scores.cpu()
+        return pruned
+
+    def _select_reused(self, features: torch.Tensor, frames: torch.Tensor,
+                       report: StepReport) -> dict[int, torch.Tensor]:
+        """Algorithm 1: candidates, scores, budgets -> reuse set per controlled layer."""
+        s, c, st, n_vis = self.settings, self._cfg, self.state, self.layout.num_visual
+        device = features.device
+        prev_attn = st.prev_attention.float().to(device)
+        similarity, candidates, protected = self._candidates(frames, prev_attn)
+        budget, blocked = self._budget(), self._blocked(device)
+        guard = blocked
         if s.policy == "strict_guarded":
-            guard = sel.top_indices(prev_attn, sel.guard_size(n_vis, budget, s.guard_fraction))
-        scores = rank(s.ranker, RankInputs(features=features, similarity=similarity, estimator=self.estimator,
-                                           score_kind="rel", generator=self._rng)).to(frames.device)
+            n_comp = n_vis - blocked.numel()
+            allowed = prev_attn.clone()
+            allowed[blocked] = float("-inf")
+            guard = torch.cat([blocked, sel.top_indices(allowed, sel.guard_size(n_comp, budget, s.guard_fraction))])
+        scores = self._scores(features, similarity, "rel", report)
         order, n_safe = sel.reuse_order(scores, candidates, budget, s.policy, guard)
         weights = [1.0] * len(c.layers)
         if s.schedule == "vla_cache" and st.prev_entropy is not None:
             weights = sel.entropy_schedule(st.prev_entropy, [i - c.own_from for i in c.layers], s.growth)
-        counts = sel.layer_budgets(s.ratio, n_vis, weights)
-        device = features.device
-        reuse = {i: order[: min(k, order.numel())].to(device) for i, k in zip(c.layers, counts, strict=True)}
+        counts = sel.layer_budgets(s.ratio, n_vis - blocked.numel(), weights)
+        reuse = {i: order[: min(k, order.numel())] for i, k in zip(c.layers, counts, strict=True)}
         report.reused = {i: int(r.numel()) for i, r in reuse.items()}
         report.candidates = int(candidates.numel())
         report.fallback = max(0, report.reused[c.layers[-1]] - n_safe)
         report.selected = reuse[c.layers[-1]].cpu()
         report.guard = guard.cpu()
         report.protected = protected.cpu()
-        report.scores = scores.detach().float().cpu()
+        report.scores = scores.cpu()
         return reuse
+
+
+def _check_unpadded(mask: torch.Tensor | None) -> None:
+    if mask is not None and mask.dim() == 2 and not bool(mask.all()):
+        raise JNDPatchError("padded inputs are not supported; pass an all-ones attention_mask")
 
 
 def apply(model: nn.Module, estimator: JNDEstimator | None = None, policy: str = "strict_guarded",
@@ -323,12 +464,12 @@ def apply(model: nn.Module, estimator: JNDEstimator | None = None, policy: str =
           **options: Any) -> PatchHandle:
     """Patch a loaded Llama-based VLA in place; returns the handle (``.remove()`` undoes it).
 
-    ``options`` are the remaining :class:`ReuseSettings` fields (schedule, layers, tau, ...).
+    ``options`` are the remaining :class:`PatchSettings` fields (schedule, layers, tau, ...).
     """
-    unknown = set(options) - set(ReuseSettings.__dataclass_fields__)
+    unknown = set(options) - set(PatchSettings.__dataclass_fields__)
     if unknown:
-        raise JNDPatchError(f"unknown option(s) {sorted(unknown)}; see jnd_patch.ReuseSettings")
-    settings = ReuseSettings(policy=policy, ratio=ratio, ranker=ranker, **options)
+        raise JNDPatchError(f"unknown option(s) {sorted(unknown)}; see jnd_patch.PatchSettings")
+    settings = PatchSettings(policy=policy, ratio=ratio, ranker=ranker, **options)
     return PatchHandle(model, estimator, settings, layout)
 
 
@@ -340,4 +481,4 @@ def remove(model: nn.Module) -> None:
     handle.remove()
 
 
-__all__ = ["apply", "remove", "PatchHandle", "ReuseSettings"]
+__all__ = ["apply", "remove", "PatchHandle", "PatchSettings"]

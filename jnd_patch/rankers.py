@@ -1,12 +1,16 @@
 """Score sources that order visual tokens for compression (higher = compress first).
 
-Each ranker only orders tokens; candidate sets, budgets and hooks are shared.
+Each ranker only orders tokens; candidate sets, budgets, guards and hooks are shared
+(``jnd_patch.selection.reuse_order`` and the budgeted-pruning rule), so the paper's baselines
+differ from Action-JND in the ranking alone. The baselines' selection math is kept in pure
+tensor functions (``fastv_scores``, ``sparsevlm_raters``, ``sparsevlm_scores``,
+``max_min_diversity``, ``divprune_order``) that know nothing about models.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import torch
 
@@ -16,11 +20,136 @@ from .estimators import JNDEstimator
 
 @dataclass
 class RankInputs:
+    """Everything a ranker may read for one control step (N = visual tokens of all views).
+
+    The attention fields are head-mean softmax probabilities computed by the plugin from q
+    and k of the previous step's prefill at layer K-1 (K = the compression layer), restricted
+    to the N visual keys (not renormalised over them: each row's visual mass is what SparseVLM's
+    raters are chosen by). They are None when no previous step exists (or the caller does not
+    record them); the attention rankers then fall back and append to ``notes``.
+    """
+
     features: torch.Tensor  # (N, D) projected visual tokens of this step
     similarity: torch.Tensor  # (N,) patch cosine to the previous frame
     estimator: JNDEstimator | None
     score_kind: str  # "rel" for KV reuse, "abs" for pruning
     generator: torch.Generator
+    budget: int | None = None  # visual tokens to compress this step (deepest controlled layer)
+    last_row: torch.Tensor | None = None  # (N,) attention of the prefill's LAST query row
+    text_rows: torch.Tensor | None = None  # (T, N) attention of the prefill's text-query rows
+    notes: list[str] = field(default_factory=list)  # human-readable fallbacks; copy into last_step.note
+
+
+def _check_row(name: str, row: torch.Tensor, n: int) -> None:
+    if row.dim() != 1 or row.shape[0] != n:
+        raise JNDPatchError(f"{name} must be ({n},) attention to the {n} visual tokens, got {tuple(row.shape)}")
+
+
+def _check_rows(name: str, rows: torch.Tensor, n: int) -> None:
+    if rows.dim() != 2 or rows.shape[1] != n or rows.shape[0] == 0:
+        raise JNDPatchError(
+            f"{name} must be (T, {n}) attention of T >= 1 text queries to the {n} visual tokens, "
+            f"got {tuple(rows.shape)}"
+        )
+
+
+def order_to_scores(order: torch.Tensor) -> torch.Tensor:
+    """A full order (compress-first index first) -> (N,) scores that ``top_indices`` sorts back to it."""
+    n = order.numel()
+    scores = torch.empty(n, dtype=torch.float32, device=order.device)
+    scores[order] = torch.arange(n, 0, -1, dtype=torch.float32, device=order.device)
+    return scores
+
+
+def fastv_scores(last_row: torch.Tensor) -> torch.Tensor:
+    """FastV (Chen et al. 2024): keep the visual tokens the last query row attends to most.
+
+    Rule of the shipped code (``pkunlp-icler/FastV``, ``modeling_llama.py``): head-mean
+    attention of layer K-1, last query row, sliced to the image tokens, TopK kept. As a
+    compression order: lowest attention compressed first. The code takes the row from the
+    same forward; under KV reuse the decision precedes the forward, so the caller passes the
+    previous step's row.
+    """
+    return -last_row.float()
+
+
+def sparsevlm_raters(text_rows: torch.Tensor) -> torch.Tensor:
+    """SparseVLM's text raters: text rows whose mean visual relevance exceeds the mean over rows.
+
+    The code (``Gumpest/SparseVLMs``) takes ``torch.where(r > r.mean())``, with ``r`` each text
+    token's relevance to the image. Here ``r`` is each text row's mean head-mean attention to
+    the visual tokens (the plugin records attention, not the text hidden states). Returns the
+    rater row indices; empty when every row is equally relevant.
+    """
+    relevance = text_rows.float().mean(dim=1)
+    return torch.nonzero(relevance > relevance.mean()).flatten()
+
+
+def sparsevlm_scores(text_rows: torch.Tensor, raters: torch.Tensor) -> torch.Tensor:
+    """SparseVLM: visual tokens ranked by the raters' mean head-mean attention; least attended compressed first.
+
+    Follows ``attn_postprocess_topk`` in ``Gumpest/SparseVLMs`` (``score.py``): attention of the
+    rater rows to the visual keys, mean over raters, TopK kept. Left out: token recycling
+    (merging pruned tokens into a few cluster tokens) and the rank-based adaptive token count,
+    since the shared code sets the budget and compressed tokens are reused or removed, not merged.
+    """
+    return -text_rows.float()[raters].mean(dim=0)
+
+
+def cosine_distance(features: torch.Tensor) -> torch.Tensor:
+    """(N, D) -> (N, N) pairwise ``1 - cosine`` in float32 (zero vectors get distance 1 to all others)."""
+    unit = torch.nn.functional.normalize(features.float(), dim=1, eps=1e-12)
+    return 1.0 - unit @ unit.T
+
+
+def max_min_diversity(distance: torch.Tensor, count: int) -> torch.Tensor:
+    """Greedy max-min diversity (DivPrune, Alvar et al. 2025): ``count`` indices in selection order.
+
+    As the DivPrune code (``vbdi/divprune``, ``DivPrune`` in ``llava_arch.py``) does: the first
+    point is the one whose nearest neighbour is farthest (the code takes the second-smallest
+    distance of each column, the smallest being the point itself; the diagonal is masked here),
+    then each step adds the point with the largest minimum distance to those already selected.
+    Ties go to the lowest index (``argmax``). Selected points are masked so none is picked twice.
+    """
+    n = distance.shape[0]
+    count = max(0, min(count, n))
+    out = torch.empty(count, dtype=torch.long, device=distance.device)
+    if count == 0:
+        return out
+    eye = torch.eye(n, dtype=torch.bool, device=distance.device)
+    nearest = distance.masked_fill(eye, float("inf")).min(dim=0).values if n > 1 else distance.new_zeros(1)
+    first = torch.argmax(nearest)
+    out[0] = first
+    min_dist = distance[first].clone()
+    taken = torch.zeros(n, dtype=torch.bool, device=distance.device)
+    taken[first] = True
+    for i in range(1, count):
+        nxt = torch.argmax(min_dist.masked_fill(taken, float("-inf")))
+        out[i] = nxt
+        taken[nxt] = True
+        min_dist = torch.minimum(min_dist, distance[nxt])
+    return out
+
+
+def divprune_order(features: torch.Tensor, budget: int) -> torch.Tensor:
+    """Full compression order from DivPrune: the ``N - budget`` diverse tokens are kept, the rest compressed.
+
+    Compressed first: the unselected tokens, most redundant first (smallest distance to the kept
+    set); then the kept tokens in reverse selection order, so shared candidate and guard code can
+    still cut the order anywhere. With nothing kept (budget = N) it is the reverse of the full
+    greedy order.
+    """
+    n = features.shape[0]
+    distance = cosine_distance(features).cpu()  # small (N, N); the greedy loop is cheaper on CPU
+    if budget >= n:
+        return max_min_diversity(distance, n).flip(0).to(features.device)
+    keep = max_min_diversity(distance, n - budget)
+    rest = torch.ones(n, dtype=torch.bool)
+    rest[keep] = False
+    rest = torch.nonzero(rest).flatten()
+    redundancy = distance[keep][:, rest].min(dim=0).values
+    rest = rest[torch.sort(redundancy, stable=True).indices]
+    return torch.cat([rest, keep.flip(0)]).to(features.device)
 
 
 def _jnd(x: RankInputs) -> torch.Tensor:
@@ -36,23 +165,66 @@ def _vla_cache(x: RankInputs) -> torch.Tensor:
     return x.similarity.float()
 
 
+def _fastv(x: RankInputs) -> torch.Tensor:
+    n = x.features.shape[0]
+    if x.last_row is None:
+        # FastV's code with no earlier layer to read (K = 0) keeps a random subset.
+        x.notes.append("fastv: no last-row attention yet (no previous prefill); random order, as FastV does at K=0")
+        return _random(x)
+    _check_row("last_row", x.last_row, n)
+    return fastv_scores(x.last_row).to(x.features.device)
+
+
+def _sparsevlm(x: RankInputs) -> torch.Tensor:
+    n = x.features.shape[0]
+    if x.text_rows is None:
+        x.notes.append("sparsevlm: no text-row attention yet (no previous prefill); random order (no raters)")
+        return _random(x)
+    _check_rows("text_rows", x.text_rows, n)
+    raters = sparsevlm_raters(x.text_rows)
+    if raters.numel() == 0:
+        x.notes.append("sparsevlm: no text row above the mean visual relevance; all text rows rate")
+        raters = torch.arange(x.text_rows.shape[0], device=x.text_rows.device)
+    return sparsevlm_scores(x.text_rows, raters).to(x.features.device)
+
+
+def _divprune(x: RankInputs) -> torch.Tensor:
+    n = x.features.shape[0]
+    budget = x.budget
+    if budget is None:
+        x.notes.append("divprune: no budget given; order = reverse of the full greedy max-min selection")
+        budget = n
+    if not 0 <= budget <= n:
+        raise JNDPatchError(f"budget {budget} outside [0, {n}] visual tokens; pass round(ratio * N)")
+    return order_to_scores(divprune_order(x.features, budget))
+
+
 RANKERS: dict[str, Callable[[RankInputs], torch.Tensor]] = {
     "jnd": _jnd,
     "random": _random,
     "vla_cache": _vla_cache,
+    "fastv": _fastv,
+    "sparsevlm": _sparsevlm,
+    "divprune": _divprune,
 }
 NEEDS_ESTIMATOR = {"jnd"}
+NEEDS_ATTENTION = frozenset({"fastv", "sparsevlm"})  # read the previous step's attention rows at layer K-1
 
 
 def check_ranker(name: str, estimator: JNDEstimator | None) -> None:
     if name not in RANKERS:
         raise JNDPatchError(f"unknown ranker {name!r}; use one of {sorted(RANKERS)}")
     if name in NEEDS_ESTIMATOR and estimator is None:
+        others = " / ".join(repr(r) for r in RANKERS if r not in NEEDS_ESTIMATOR)
         raise JNDPatchError(
-            f"ranker {name!r} needs an estimator: pass jnd_patch.load_estimator(path), "
-            "or choose ranker='random' / 'vla_cache'"
+            f"ranker {name!r} needs an estimator: pass jnd_patch.load_estimator(path), or choose ranker={others}"
         )
 
 
 def rank(name: str, inputs: RankInputs) -> torch.Tensor:
-    return RANKERS[name](inputs)
+    """(N,) float scores of ranker ``name``, higher = compressed first; fallbacks are appended to ``inputs.notes``."""
+    scores = RANKERS[name](inputs)
+    n = inputs.features.shape[0]
+    if scores.shape != (n,):
+        raise JNDPatchError(f"ranker {name!r} returned shape {tuple(scores.shape)}, expected ({n},)")
+    return scores

@@ -98,6 +98,17 @@ def reuse_order(
     return torch.cat([safe, fill]), safe.numel()
 
 
+def prune_order(
+    scores: torch.Tensor, candidates: torch.Tensor, budget: int, blocked: torch.Tensor
+) -> tuple[torch.Tensor, int]:
+    """Eq. 12 (``budgeted``): exactly ``budget`` positions to prune, and how many are candidates.
+
+    TopK of the safe candidates by score; when they are fewer than the budget, all of them
+    plus the best-scoring other positions. ``blocked`` positions are never pruned.
+    """
+    return reuse_order(scores, candidates, budget, "strict_guarded", blocked)
+
+
 def layer_budgets(ratio: float, num_visual: int, weights: list[float]) -> list[int]:
     """Per controlled layer reuse counts: ``round(ratio * N * w)``, non-decreasing, deepest = ratio * N.
 

@@ -28,6 +28,19 @@ class StepReport:
 
 
 @dataclass
+class DecodeContext:
+    """Where the KV cache of a pruned prefill stands, so its decode steps attend correctly.
+
+    Layers ``>= prune_layer`` hold only ``key_pos`` (absolute positions); the others hold
+    ``0 .. total-1``.
+    """
+
+    prune_layer: int
+    total: int  # tokens in the full layers' cache
+    key_pos: torch.Tensor  # absolute positions held by the pruned layers' cache
+
+
+@dataclass
 class EpisodeState:
     """Everything carried from one control step to the next; ``reset()`` forgets it all."""
 
@@ -37,43 +50,72 @@ class EpisodeState:
     prev_entropy: torch.Tensor | None = None  # (layers recorded,) mean text-row entropy
     kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # visual K/V per layer
     final_visual: torch.Tensor | None = None  # (1, N, D) last-layer output at visual positions
+    prev_action_attention: torch.Tensor | None = None  # (N,) action-to-vision, previous step
+    action_sum: torch.Tensor | None = None  # this step's action-to-vision rows so far (sum)
+    action_count: int = 0
+    prev_rank_rows: dict[str, torch.Tensor] = field(default_factory=dict)  # rows rankers read (layer K-1)
+    decode: DecodeContext | None = None
 
     def reset(self) -> None:
         self.step = 0
         self.prev_frames = self.prev_attention = self.prev_entropy = self.final_visual = None
-        self.kv = {}
+        self.prev_action_attention = self.action_sum = None
+        self.action_count = 0
+        self.kv, self.prev_rank_rows = {}, {}
+        self.decode = None
 
-    @property
-    def has_history(self) -> bool:
-        return self.prev_frames is not None and self.prev_attention is not None and bool(self.kv)
+    def add_action_attention(self, total: torch.Tensor | None, count: int) -> None:
+        if total is None or not count:
+            return
+        self.action_sum = total if self.action_sum is None else self.action_sum + total
+        self.action_count += count
+
+    def close_action_attention(self) -> None:
+        """The finished step's action-to-vision attention becomes the previous one."""
+        if self.action_count:
+            self.prev_action_attention = self.action_sum / self.action_count
+        self.action_sum, self.action_count = None, 0
+
+    def has_history(self, pruning: bool) -> bool:
+        if self.prev_frames is None:
+            return False
+        if pruning:
+            return self.prev_action_attention is not None
+        return self.prev_attention is not None and bool(self.kv)
 
 
 @dataclass
 class StepPlan:
-    """One prefill as the patched layers run it.
+    """One decoder forward as the patched layers run it (a prefill, or a decode step after pruning).
 
-    For every layer ``i >= own_from`` the layer runs the plugin's own path: ``kept[i]``
-    are the absolute positions still in the hidden-state sequence, ``reused[i]`` the
-    visual indices whose K/V come from the previous step. ``drop[i]`` (controlled layers
-    only) indexes, within the previous layer's kept positions, those that stay.
+    For every layer ``i >= own_from``: ``kept[i]`` are the absolute positions of the
+    hidden-state rows (the queries), ``reused[i]`` the visual indices whose K/V come from
+    the previous step (KV reuse), ``drop[i]`` (where the sequence shrinks) indexes, within
+    the previous layer's rows, those that stay, and ``mask[i]`` an explicit boolean mask
+    (queries x keys) where neither "causal over the rows" nor "attend to all" is right.
+    Pruned positions (``pruned``, from ``prune_layer`` on) have no K/V at all.
     """
 
-    seq_len: int
+    seq_len: int  # prefill: sequence length; decode: full layers' cache length after this step
     vis_start: int
     num_visual: int
     own_from: int
     last_layer: int
     causal: bool
-    attn_layer: int
+    attn_layer: int  # text-to-vision protection attention (KV reuse); -1: none
     text_pos: torch.Tensor
     cos: torch.Tensor
     sin: torch.Tensor
+    prefill: bool = True
+    rank_layer: int = -1  # layer whose last/text rows the attention rankers read next step; -1: none
     kept: dict[int, torch.Tensor] = field(default_factory=dict)
     reused: dict[int, torch.Tensor] = field(default_factory=dict)
     drop: dict[int, torch.Tensor] = field(default_factory=dict)
     text_rows: dict[int, torch.Tensor] = field(default_factory=dict)
+    action_rows: dict[int, torch.Tensor] = field(default_factory=dict)  # rows recorded as action queries
     rope: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # (cos, sin) at kept
-    mask: dict[int, torch.Tensor | None] = field(default_factory=dict)  # causal mask kept x all, if ragged
+    mask: dict[int, torch.Tensor | None] = field(default_factory=dict)
+    pruned: torch.Tensor | None = None  # visual indices removed from prune_layer on
     prev_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
     prev_final: torch.Tensor | None = None
     # Filled while the forward runs, committed to EpisodeState when it completes.
@@ -81,6 +123,13 @@ class StepPlan:
     entropy: dict[int, torch.Tensor] = field(default_factory=dict)
     attention: torch.Tensor | None = None
     final_visual: torch.Tensor | None = None
+    action_sum: torch.Tensor | None = None
+    action_count: int = 0
+    rank_rows: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    @property
+    def reusing(self) -> bool:
+        return self.prefill and self.pruned is None
 
     @classmethod
     def build(
@@ -90,9 +139,10 @@ class StepPlan:
         num_layers: int,
         own_from: int,
         device: torch.device,
+        action_pos: torch.Tensor | None = None,
         **common,
     ) -> StepPlan:
-        """Derive kept/reused/drop per layer from the reuse sets of the controlled layers.
+        """KV reuse: derive kept/reused/drop per layer from the controlled layers' reuse sets.
 
         ``reuse_by_layer`` maps controlled layer -> visual indices; sets must grow with depth.
         """
@@ -118,6 +168,69 @@ class StepPlan:
             plan.mask[i] = mask
             plan.reused[i] = current
             plan.text_rows[i] = torch.searchsorted(kept, plan.text_pos)
+        return plan
+
+    @classmethod
+    def build_pruned(
+        cls,
+        *,
+        pruned: torch.Tensor,
+        prune_layer: int,
+        num_layers: int,
+        device: torch.device,
+        action_pos: torch.Tensor,
+        **common,
+    ) -> StepPlan:
+        """Budgeted pruning: ``pruned`` visual indices leave the sequence at ``prune_layer``.
+
+        Every layer runs the plugin's path (layers before ``prune_layer`` to record the
+        action-to-vision attention on the full grid). After the cut the rows are the kept
+        positions in order, so "causal over the rows" is the right mask and RoPE uses the
+        kept positions' own cos/sin.
+        """
+        plan = cls(own_from=0, last_layer=num_layers - 1, **common)
+        positions = torch.arange(plan.seq_len, device=device)
+        plan.pruned = torch.sort(pruned.to(device)).values
+        gone = torch.zeros(plan.seq_len, dtype=torch.bool, device=device)
+        gone[plan.pruned + plan.vis_start] = True
+        kept_after = positions[~gone]
+        empty = plan.pruned[:0]
+        for i in range(num_layers):
+            full = i < prune_layer or not plan.pruned.numel()
+            kept = positions if full else kept_after
+            if i == prune_layer and not full:
+                plan.drop[i] = kept_after
+            plan.kept[i] = kept
+            plan.rope[i] = (plan.cos, plan.sin) if full else (plan.cos[:, kept], plan.sin[:, kept])
+            plan.mask[i] = None
+            plan.reused[i] = empty
+            if i < prune_layer:
+                plan.text_rows[i] = plan.text_pos
+                plan.action_rows[i] = action_pos
+        return plan
+
+    @classmethod
+    def build_decode(
+        cls,
+        *,
+        context: DecodeContext,
+        positions: torch.Tensor,
+        num_layers: int,
+        **common,
+    ) -> StepPlan:
+        """A decode step on a pruned prefill's ragged cache; its queries are action queries."""
+        plan = cls(own_from=0, last_layer=num_layers - 1, prefill=False, **common)
+        n = positions.numel()
+        rows = torch.arange(n, device=positions.device)
+        full_keys = torch.arange(context.total + n, device=positions.device)
+        pruned_keys = torch.cat([context.key_pos.to(positions.device), positions])
+        for i in range(num_layers):
+            plan.kept[i] = positions
+            plan.rope[i] = (plan.cos, plan.sin)
+            keys = full_keys if i < context.prune_layer else pruned_keys
+            plan.mask[i] = keys[None, :] <= positions[:, None] if plan.causal and n > 1 else None
+            if i < context.prune_layer:
+                plan.action_rows[i] = rows
         return plan
 
     def tokens_per_layer(self, num_layers: int) -> list[int]:

@@ -4,13 +4,18 @@
 embedding to a 16x16 grid per image), ``projector`` and a ``LlamaForCausalLM`` at
 ``language_model``; the prefill is ``[BOS][256 visual][prompt]`` and ``predict_action``
 decodes 7 action tokens greedily (one prefill + 6 one-token forwards on the KV cache),
-exactly the call pattern of ``generate``. Random weights: its actions mean nothing.
+exactly the call pattern of ``generate``. ``TinyOFT`` mirrors OpenVLA-OFT: two views, a
+proprio token, 56 action slots decoded in one bidirectional forward, an L1-regression
+head giving chunks of 8 actions. Random weights: their actions mean nothing.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import torch
+from packaging.version import Version
 from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM
 
@@ -167,3 +172,158 @@ def moving_object_frames(steps: int, seed: int = 0, speed: int = 6) -> list[torc
         f[:, :, 80:120, x : x + 40] = color
         frames.append(frames_to_pixel_values(f))
     return frames
+
+
+# ---- OpenVLA-OFT ------------------------------------------------------------------------
+NUM_ACTIONS_CHUNK = 8  # OFT's LIBERO constants (prismatic.vla.constants); the layout reads them from here
+PROPRIO_DIM = 8  # eef position (3) + axis-angle (3) + gripper qpos (2)
+ACTION_SLOTS = NUM_ACTIONS_CHUNK * ACTION_DIM
+EMPTY_TOKEN = 29871  # appended after "Out:" by predict_action, as at training time
+STOP_INDEX = 2  # </s>, appended after the action slots (seen at training time)
+_ADDITIVE_4D_MASKS = compat.VERSION >= Version("4.41.0")  # transformers PR #30348
+
+
+def full_attention_mask(embeds: torch.Tensor) -> torch.Tensor:
+    """A 4D mask that lets every position attend to every other one (bidirectional attention).
+
+    Stock transformers builds a causal mask unless given a 4D one; 4.40 reads a 4D mask as
+    1 = attend, 4.41 and later take it additive (0 = attend) and pass it on as is.
+    """
+    b, n = embeds.shape[:2]
+    fill = torch.zeros if _ADDITIVE_4D_MASKS else torch.ones
+    return fill(b, 1, n, n, dtype=embeds.dtype, device=embeds.device)
+
+
+class TinyProprioProjector(nn.Module):
+    """OFT's ``ProprioProjector``: Linear proprio_dim -> D, GELU, Linear D -> D (same parameter names)."""
+
+    def __init__(self, llm_dim: int, proprio_dim: int = PROPRIO_DIM) -> None:
+        super().__init__()
+        self.fc1, self.act_fn1, self.fc2 = nn.Linear(proprio_dim, llm_dim), nn.GELU(), nn.Linear(llm_dim, llm_dim)
+
+    def forward(self, proprio: torch.Tensor) -> torch.Tensor:
+        return self.fc2(self.act_fn1(self.fc1(proprio)))
+
+
+class _MLPResNetBlock(nn.Module):
+    def __init__(self, dim: int) -> None:
+        super().__init__()
+        self.ffn = nn.Sequential(nn.LayerNorm(dim), nn.Linear(dim, dim), nn.ReLU())
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x + self.ffn(x)
+
+
+class _MLPResNet(nn.Module):
+    def __init__(self, num_blocks: int, input_dim: int, hidden_dim: int, output_dim: int) -> None:
+        super().__init__()
+        self.layer_norm1, self.fc1, self.relu = nn.LayerNorm(input_dim), nn.Linear(input_dim, hidden_dim), nn.ReLU()
+        self.mlp_resnet_blocks = nn.ModuleList([_MLPResNetBlock(hidden_dim) for _ in range(num_blocks)])
+        self.layer_norm2, self.fc2 = nn.LayerNorm(hidden_dim), nn.Linear(hidden_dim, output_dim)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.relu(self.fc1(self.layer_norm1(x)))
+        for block in self.mlp_resnet_blocks:
+            x = block(x)
+        return self.fc2(self.layer_norm2(x))
+
+
+class TinyL1RegressionActionHead(nn.Module):
+    """OFT's ``L1RegressionActionHead``: the 7 slot states of each chunk step, concatenated, -> MLP-ResNet -> 7."""
+
+    def __init__(self, input_dim: int, hidden_dim: int, action_dim: int = ACTION_DIM) -> None:
+        super().__init__()
+        self.action_dim = action_dim
+        self.model = _MLPResNet(2, input_dim * action_dim, hidden_dim, action_dim)
+
+    def predict_action(self, actions_hidden_states: torch.Tensor) -> torch.Tensor:
+        """(B, chunk * 7, D) -> (B, chunk, 7)."""
+        return self.model(actions_hidden_states.reshape(actions_hidden_states.shape[0], NUM_ACTIONS_CHUNK, -1))
+
+
+@dataclass
+class TinyOFTOutput:
+    actions: torch.Tensor  # (1, 8, 7)
+    last_hidden_state: torch.Tensor  # (1, L, D), after the final norm
+
+
+class TinyOFT(nn.Module):
+    """OpenVLA-OFT-shaped VLA with random weights: its actions mean nothing.
+
+    Mirrors OFT's ``predict_action`` (moojink/openvla-oft, L1-regression head, proprio on):
+    two views (primary, wrist; ``pixel_values`` (1, 12, 224, 224)) give 512 projected
+    patches, the proprio token follows them, then the prompt (``29871`` appended), 56
+    zero-embedded action slots and ``</s>``. ONE bidirectional forward of the Llama decoder
+    (an explicit all-visible 4D mask, stock transformers); the action head reads the final
+    hidden states at OFT's offsets ``NUM_PATCHES + NUM_PROMPT_TOKENS`` (513 + prompt tokens
+    after BOS) onward, i.e. from the last prompt token: OFT's read-out is shifted by one like
+    next-token prediction, ``[L-58, L-2)`` of an ``L``-token sequence. Unlike the real model,
+    the head and the proprio projector are submodules, and ``predict_action`` goes through
+    ``forward`` (the real one calls ``language_model`` directly). Returns normalised actions
+    (no dataset statistics for a random model).
+    """
+
+    def __init__(self, config: LlamaConfig | None = None, vision_dim: int = 96, seed: int = 0) -> None:
+        super().__init__()
+        torch.manual_seed(seed)
+        config = config or tiny_llama_config()
+        self.config = config
+        self.vision_backbone = TinyVisionBackbone(vision_dim, num_images=2)
+        self.projector = TinyProjector(vision_dim, config.hidden_size)
+        self.language_model = LlamaForCausalLM(config)
+        self.proprio_projector = TinyProprioProjector(config.hidden_size)
+        self.action_head = TinyL1RegressionActionHead(config.hidden_size, config.hidden_size)
+        self.eval()
+
+    @property
+    def num_patches(self) -> int:
+        """Positions between BOS and the prompt: visual patches of all views + the proprio token."""
+        backbone = self.vision_backbone
+        return backbone.featurizer.patch_embed.num_patches * backbone.num_images_in_input + 1
+
+    def _prepare_input_for_action_prediction(self, input_ids: torch.Tensor) -> torch.Tensor:
+        """``[prompt][56 placeholder ids][</s>]``, as the OFT method of the same name (OFT is recognised by it)."""
+        slots = torch.full_like(input_ids[:, :1], 1).expand(-1, ACTION_SLOTS)
+        return torch.cat([input_ids, slots, torch.full_like(input_ids[:, :1], STOP_INDEX)], dim=1)
+
+    def embed(self, input_ids: torch.Tensor, pixel_values: torch.Tensor, proprio: torch.Tensor) -> torch.Tensor:
+        """``[BOS][projected patches][proprio][prompt][zeroed slots][</s>]`` as the decoder sees it."""
+        dtype = self.projector.fc1.weight.dtype
+        ids = self._prepare_input_for_action_prediction(input_ids)
+        text = self.language_model.get_input_embeddings()(ids)
+        slot = torch.zeros(ids.shape[1], 1, dtype=text.dtype, device=text.device)
+        slot[-ACTION_SLOTS - 1 : -1] = 1
+        text = text * (1 - slot)  # OFT zeroes the action-slot embeddings
+        patches = self.projector(self.vision_backbone(pixel_values.to(dtype)))
+        prop = torch.as_tensor(proprio, dtype=dtype, device=patches.device).reshape(patches.shape[0], -1)
+        prop = self.proprio_projector(prop)[:, None]
+        return torch.cat([text[:, :1], patches, prop, text[:, 1:]], dim=1)
+
+    def forward(self, input_ids: torch.Tensor, pixel_values: torch.Tensor, proprio: torch.Tensor,
+                attention_mask: torch.Tensor | None = None) -> TinyOFTOutput:
+        """One parallel-decoding forward; ``attention_mask`` (all ones, unpadded) is accepted and unused."""
+        if not torch.all(input_ids[:, -1] == EMPTY_TOKEN):
+            input_ids = torch.cat([input_ids, torch.full_like(input_ids[:, :1], EMPTY_TOKEN)], dim=1)
+        embeds = self.embed(input_ids, pixel_values, proprio)
+        out = self.language_model.model(inputs_embeds=embeds, attention_mask=full_attention_mask(embeds),
+                                        use_cache=False)
+        hidden = out.last_hidden_state
+        lo = self.num_patches + input_ids.shape[1] - 1  # NUM_PATCHES + NUM_PROMPT_TOKENS
+        actions = self.action_head.predict_action(hidden[:, lo : lo + ACTION_SLOTS])
+        return TinyOFTOutput(actions=actions, last_hidden_state=hidden)
+
+    def action_chunk(self, input_ids: torch.Tensor, pixel_values: torch.Tensor,
+                     proprio: torch.Tensor) -> torch.Tensor:
+        """Differentiable (1, 8, 7) normalised action chunk."""
+        return self(input_ids, pixel_values, proprio).actions
+
+    @torch.no_grad()
+    def predict_action(self, input_ids: torch.Tensor, pixel_values: torch.Tensor, proprio: torch.Tensor,
+                       unnorm_key: str | None = None, **kwargs) -> np.ndarray:
+        """(8, 7) normalised actions (float64, as OFT's un-normalised output); ``unnorm_key`` is ignored."""
+        return self.action_chunk(input_ids, pixel_values, proprio)[0].double().cpu().numpy()
+
+
+def random_proprio(seed: int = 0) -> torch.Tensor:
+    """A normalised (8,) proprio state in [-1, 1]."""
+    return torch.rand(PROPRIO_DIM, generator=torch.Generator().manual_seed(seed)) * 2 - 1

@@ -61,13 +61,13 @@ def find_cache(kwargs: dict[str, Any]) -> Any:
     return None
 
 
-def cache_length(cache: Any) -> int:
-    """Tokens already in ``cache`` (legacy tuples, Cache objects or None)."""
+def cache_length(cache: Any, layer: int = 0) -> int:
+    """Tokens already in ``cache`` at ``layer`` (legacy tuples, Cache objects or None)."""
     if cache is None:
         return 0
     if isinstance(cache, (tuple, list)):
-        return int(cache[0][0].shape[-2]) if len(cache) else 0
-    return int(cache.get_seq_length())
+        return int(cache[layer][0].shape[-2]) if len(cache) > layer else 0
+    return int(cache.get_seq_length(layer))
 
 
 def layer_output(hidden: torch.Tensor, kwargs: dict[str, Any]) -> Any:

@@ -1,0 +1,434 @@
+"""Load an OpenVLA or OpenVLA-OFT policy behind one small interface (LIBERO rollouts, benchmarks).
+
+``load_policy(name)`` takes ``"tiny"`` / ``"tiny-oft"`` (random stand-ins from
+``jnd_patch.tiny``: their actions mean nothing), a LIBERO hub id
+(``openvla/openvla-7b-finetuned-libero-{spatial,object,goal,10}``,
+``moojink/openvla-7b-oft-finetuned-libero-{spatial,object,goal,10,spatial-object-goal-10}``)
+or a local checkpoint directory, and returns a :class:`Policy` whose ``model`` is what
+``jnd_patch.apply`` patches (one line, no ``layout=``).
+
+Real checkpoints follow the public evaluation code (``openvla/openvla``
+``experiments/robot/openvla_utils.py`` and ``moojink/openvla-oft`` of the same name):
+``AutoProcessor`` / ``AutoModelForVision2Seq`` with ``trust_remote_code=True``, bf16 on CUDA;
+OFT adds ``set_num_images_in_input(2)``, ``dataset_statistics.json``, the
+``action_head--*_checkpoint.pt`` (L1 regression) and ``proprio_projector--*_checkpoint.pt``
+files (``torch.load(weights_only=True)``, DDP ``module.`` prefixes stripped), and needs the
+``openvla-oft`` code (``prismatic``) plus its transformers fork for bidirectional attention.
+They need the hub or a downloaded directory and cannot be exercised offline.
+"""
+
+from __future__ import annotations
+
+import json
+import re
+import warnings
+import zlib
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from packaging.version import Version
+from torch import nn
+
+from .errors import JNDPatchError
+from .flops import prefill_flops
+from .hooks import compat
+from .layout import LAYOUT_ATTR, VisualLayout, oft_layout, resolve_model
+from .tiny import ACTION_DIM, EMPTY_TOKEN, PROPRIO_DIM, TinyOFT, TinyOpenVLA, frames_to_pixel_values
+
+FAMILIES = ("openvla", "oft")
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
+PROMPT = "In: What action should the robot take to {}?\nOut:"
+IMAGE_SHAPE = (224, 224, 3)
+TINY = {"tiny": "openvla", "tiny-oft": "oft"}
+OPENVLA_HUB = {f"openvla/openvla-7b-finetuned-{s.replace('_', '-')}": s for s in SUITES}
+# OFT hub checkpoints: suite and training step of their component files (openvla-oft's openvla_utils.py)
+OFT_HUB = {
+    "moojink/openvla-7b-oft-finetuned-libero-spatial": ("libero_spatial", 150000),
+    "moojink/openvla-7b-oft-finetuned-libero-object": ("libero_object", 150000),
+    "moojink/openvla-7b-oft-finetuned-libero-goal": ("libero_goal", 50000),
+    "moojink/openvla-7b-oft-finetuned-libero-10": ("libero_10", 150000),
+    "moojink/openvla-7b-oft-finetuned-libero-spatial-object-goal-10": (None, 300000),
+}
+OFT_COMPONENTS = ("action_head", "proprio_projector")
+OFT_INSTALL = (
+    "pip install git+https://github.com/moojink/openvla-oft.git "
+    "'transformers @ git+https://github.com/moojink/transformers-openvla-oft.git'"
+)
+REMOTE_CODE_BREAKS = Version("4.50.0")
+_DTYPES = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16, "fp16": torch.float16, "float16": torch.float16,
+           "fp32": torch.float32, "float32": torch.float32}
+
+Predictor = Callable[[list[np.ndarray], str, np.ndarray | None], np.ndarray]
+
+
+@dataclass
+class Policy:
+    """A loaded VLA policy: ``predict`` one observation, ``model`` for ``jnd_patch.apply``.
+
+    ``predict`` returns float64 ``(chunk, 7)``: exactly what the model's own
+    ``predict_action`` returns, i.e. un-normalised end-effector deltas (xyz, axis-angle xyz)
+    and the gripper in the training-data convention (about 0 = close, 1 = open), NOT yet
+    post-processed for LIBERO (``2x - 1``, sign, invert: NOTES section 3, done by the rollout
+    code). The tiny models return normalised, random values that mean nothing.
+    """
+
+    name: str
+    family: str  # "openvla" | "oft"
+    model: nn.Module
+    layout: VisualLayout
+    views: int  # 1 | 2 (primary, wrist)
+    chunk: int  # 1 | 8 actions per query
+    uses_proprio: bool
+    unnorm_key: str | None
+    device: torch.device
+    dtype: torch.dtype
+    predictor: Predictor = field(repr=False)
+    prompt_ids: Callable[[str], list[int]] = field(repr=False)
+
+    def predict(self, images: list[np.ndarray], instruction: str, proprio: np.ndarray | None = None) -> np.ndarray:
+        """``images``: uint8 (224, 224, 3) frames after the LIBERO preprocessing, primary first.
+
+        ``proprio``: the raw 8-dim state (eef pos, axis-angle, gripper qpos) for OFT, normalised
+        here with the checkpoint's statistics; ignored by OpenVLA.
+        """
+        self._check(images, instruction, proprio)
+        if self.uses_proprio:
+            proprio = np.asarray(proprio, dtype=np.float64)
+        out = np.asarray(self.predictor(list(images), instruction, proprio), dtype=np.float64)
+        return out.reshape(self.chunk, ACTION_DIM)
+
+    def prefill_tokens(self, instruction: str) -> int:
+        """Decoder tokens of one prefill for ``instruction`` (FLOPs accounting)."""
+        n = len(self.prompt_ids(instruction))  # BOS + prompt, then predict_action's empty token
+        tail = self.layout.text_start_offset + self.layout.text_end_offset
+        return n + 1 + self.layout.num_visual + tail
+
+    def vanilla_prefill_flops(self, instruction: str) -> float:
+        """Prefill FLOPs of the uncompressed model (VLA-Cache's formula, ``jnd_patch.flops``)."""
+        cfg = resolve_model(self.model, None).decoder.config
+        n = self.prefill_tokens(instruction)
+        return prefill_flops([n] * cfg.num_hidden_layers, cfg.hidden_size, cfg.intermediate_size)
+
+    def _check(self, images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> None:
+        if not isinstance(images, (list, tuple)) or len(images) != self.views:
+            got = len(images) if isinstance(images, (list, tuple)) else type(images).__name__
+            raise JNDPatchError(
+                f"{self.name} takes {self.views} image(s) (primary{', wrist' if self.views > 1 else ''}) as a list, "
+                f"got {got}"
+            )
+        for i, img in enumerate(images):
+            if not isinstance(img, np.ndarray) or img.dtype != np.uint8 or img.shape != IMAGE_SHAPE:
+                desc = f"{img.dtype} {img.shape}" if isinstance(img, np.ndarray) else type(img).__name__
+                raise JNDPatchError(
+                    f"image {i} must be a uint8 numpy array of shape {IMAGE_SHAPE} (LIBERO-preprocessed), got {desc}"
+                )
+        if not isinstance(instruction, str) or not instruction.strip():
+            raise JNDPatchError(f"instruction must be a non-empty string, got {instruction!r}")
+        if self.uses_proprio:
+            p = None if proprio is None else np.asarray(proprio)
+            if p is None or p.shape != (PROPRIO_DIM,) or not np.isfinite(p).all():
+                raise JNDPatchError(
+                    f"{self.name} needs proprio: a finite ({PROPRIO_DIM},) state (eef pos 3, axis-angle 3, gripper "
+                    f"qpos 2), got {None if p is None else p.shape}"
+                )
+
+
+# ---- names, families, devices ---------------------------------------------------------
+def family_of(name: str) -> str:
+    """``"openvla"`` or ``"oft"`` for a tiny name, a known hub id or a local checkpoint directory."""
+    if name in TINY:
+        return TINY[name]
+    if name in OPENVLA_HUB:
+        return "openvla"
+    if name in OFT_HUB:
+        return "oft"
+    path = Path(name).expanduser()
+    if path.is_dir():
+        return detect_family_dir(path)
+    known = ", ".join([*TINY, *OPENVLA_HUB, *OFT_HUB])
+    raise JNDPatchError(
+        f"unknown policy {name!r}: not a tiny model, a known LIBERO hub id or a local directory. Use one of "
+        f"{known}, or download a checkpoint (huggingface-cli download ID --local-dir DIR) and pass DIR"
+    )
+
+
+def detect_family(config: dict[str, Any], files: Iterable[str] = ()) -> str:
+    """Family of a checkpoint from its ``config.json`` and file names.
+
+    Both families are ``OpenVLAForActionPrediction`` (``model_type`` "openvla"); an OFT
+    checkpoint also ships its L1-regression head as ``action_head--*checkpoint*.pt``.
+    """
+    archs = config.get("architectures") or []
+    if config.get("model_type") != "openvla" and "OpenVLAForActionPrediction" not in archs:
+        raise JNDPatchError(
+            f"checkpoint is neither OpenVLA nor OpenVLA-OFT (config.json: model_type={config.get('model_type')!r}, "
+            f"architectures={archs}); load_policy takes OpenVLAForActionPrediction checkpoints. For another "
+            "Llama-based VLA call jnd_patch.apply(model, estimator, layout=jnd_patch.VisualLayout(...))"
+        )
+    names = [Path(f).name for f in files]
+    return "oft" if any("action_head" in f and "checkpoint" in f for f in names) else "openvla"
+
+
+def detect_family_dir(path: str | Path) -> str:
+    path = Path(path)
+    cfg_file = path / "config.json"
+    if not cfg_file.is_file():
+        raise JNDPatchError(f"{path} has no config.json: not a transformers checkpoint directory")
+    try:
+        config = json.loads(cfg_file.read_text())
+    except (OSError, json.JSONDecodeError) as e:
+        raise JNDPatchError(f"{cfg_file} is not readable JSON ({e})") from e
+    return detect_family(config, (p.name for p in path.iterdir()))
+
+
+def resolve_device(device: str | torch.device) -> torch.device:
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise JNDPatchError(f"invalid device {device!r}; use 'cpu', 'cuda' or 'cuda:N'") from e
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise JNDPatchError(
+                f"device {device!r} asked for CUDA, but torch.cuda.is_available() is False "
+                f"(torch {torch.__version__}); run with device='cpu' or install a CUDA build of torch"
+            )
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise JNDPatchError(f"device {device!r}: only {torch.cuda.device_count()} CUDA device(s) visible")
+    return dev
+
+
+def resolve_dtype(dtype: str | torch.dtype | None, device: torch.device, real: bool) -> torch.dtype:
+    """``None``: bf16 for real checkpoints on CUDA (as the public evaluations), float32 otherwise."""
+    if dtype is None:
+        return torch.bfloat16 if real and device.type == "cuda" else torch.float32
+    if isinstance(dtype, torch.dtype):
+        return dtype
+    if dtype not in _DTYPES:
+        raise JNDPatchError(f"unknown dtype {dtype!r}; use one of {sorted(_DTYPES)}")
+    return _DTYPES[dtype]
+
+
+def resolve_unnorm_key(norm_stats: dict[str, Any], key: str | None) -> str:
+    """The dataset-statistics key to un-normalise with (OFT's ``_no_noops`` suffix accepted)."""
+    available = sorted(norm_stats)
+    if key is None:
+        if len(available) == 1:
+            return available[0]
+        raise JNDPatchError(f"this checkpoint has statistics for {available}; pass suite= or unnorm_key=")
+    for k in (key, f"{key}_no_noops"):
+        if k in norm_stats:
+            return k
+    raise JNDPatchError(f"no dataset statistics {key!r} in this checkpoint (it has {available}); pass unnorm_key=")
+
+
+def normalize_proprio(proprio: np.ndarray, stats: dict[str, Any]) -> np.ndarray:
+    """OFT's LIBERO proprio normalisation (BOUNDS_Q99): [q01, q99] -> [-1, 1] where ``mask``, clipped."""
+    lo, hi = np.asarray(stats["q01"], dtype=np.float64), np.asarray(stats["q99"], dtype=np.float64)
+    mask = np.asarray(stats.get("mask", np.ones_like(lo, dtype=bool)), dtype=bool)
+    x = np.asarray(proprio, dtype=np.float64)
+    return np.clip(np.where(mask, 2 * (x - lo) / (hi - lo + 1e-8) - 1, x), -1.0, 1.0)
+
+
+def prompt(instruction: str) -> str:
+    """OpenVLA's (and OFT's) prompt; both evaluations lower-case the task description."""
+    return PROMPT.format(instruction.lower())
+
+
+def toy_prompt_ids(instruction: str) -> list[int]:
+    """Deterministic toy tokenizer for the tiny models: BOS + one id per word / punctuation mark.
+
+    Ids are in [3, 31000), below OpenVLA's action-token range; the same text always gives the
+    same ids (crc32, not Python's salted ``hash``).
+    """
+    pieces = re.findall(r"\w+|[^\w\s]", prompt(instruction))
+    return [1] + [3 + zlib.crc32(p.encode()) % 30997 for p in pieces]
+
+
+# ---- loading --------------------------------------------------------------------------
+def load_policy(name: str, *, device: str | torch.device = "cpu", dtype: str | torch.dtype | None = None,
+                suite: str | None = None, unnorm_key: str | None = None, seed: int = 0) -> Policy:
+    """Load ``name`` (see module docstring) as a :class:`Policy`.
+
+    ``suite`` (one of ``SUITES``) picks the dataset statistics of a multi-suite checkpoint
+    (default: the suite the checkpoint was fine-tuned on); ``unnorm_key`` overrides it.
+    ``seed`` only seeds the tiny models' random weights.
+    """
+    if suite is not None and suite not in SUITES:
+        raise JNDPatchError(f"unknown suite {suite!r}; use one of {SUITES}")
+    family = family_of(name)
+    dev = resolve_device(device)
+    dt = resolve_dtype(dtype, dev, real=name not in TINY)
+    if name in TINY:
+        return _tiny_policy(name, family, dev, dt, seed)
+    key = unnorm_key or suite or OPENVLA_HUB.get(name) or OFT_HUB.get(name, (None,))[0]
+    return _real_policy(name, family, dev, dt, key)
+
+
+def _tiny_policy(name: str, family: str, device: torch.device, dtype: torch.dtype, seed: int) -> Policy:
+    model = (TinyOFT if family == "oft" else TinyOpenVLA)(seed=seed).to(device=device, dtype=dtype)
+    layout = resolve_model(model, None).layout
+
+    def predictor(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> np.ndarray:
+        ids = torch.tensor([toy_prompt_ids(instruction)], device=device)
+        rgb = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
+        pv = frames_to_pixel_values(rgb).to(device=device, dtype=dtype)
+        if family == "oft":  # no dataset statistics: the random model takes proprio as given
+            return model.predict_action(ids, pv, torch.as_tensor(proprio, dtype=dtype, device=device))
+        return model.predict_action(ids, pv)[None]
+
+    oft = family == "oft"
+    return Policy(name=name, family=family, model=model, layout=layout, views=layout.views,
+                  chunk=layout.action_slots // ACTION_DIM if oft else 1, uses_proprio=oft, unnorm_key=None,
+                  device=device, dtype=dtype, predictor=predictor, prompt_ids=toy_prompt_ids)
+
+
+def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtype, key: str | None) -> Policy:
+    if compat.VERSION >= REMOTE_CODE_BREAKS:
+        raise JNDPatchError(
+            f"OpenVLA's hub code (trust_remote_code) breaks on transformers >= {REMOTE_CODE_BREAKS} (NOTES section 1); "
+            f"this is {compat.VERSION}: install transformers==4.40.1 (OFT: its 4.40.1 fork, {OFT_INSTALL})"
+        )
+    from PIL import Image
+    from transformers import AutoModelForVision2Seq, AutoProcessor
+
+    oft = family == "oft"
+    if oft:
+        heads = _import_oft_code()
+    processor = AutoProcessor.from_pretrained(name, trust_remote_code=True)
+    vla = AutoModelForVision2Seq.from_pretrained(name, torch_dtype=dtype, low_cpu_mem_usage=True,
+                                                 trust_remote_code=True)
+    action_head = proprio_projector = None
+    if oft:
+        vla.vision_backbone.set_num_images_in_input(2)
+        stats = _checkpoint_file(name, "dataset_statistics.json", required=False)
+        if stats is not None:
+            vla.norm_stats = json.loads(Path(stats).read_text())
+        llm_dim = vla.config.text_config.hidden_size
+        action_head = heads["L1RegressionActionHead"](input_dim=llm_dim, hidden_dim=llm_dim,
+                                                      action_dim=heads["ACTION_DIM"])
+        proprio_projector = heads["ProprioProjector"](llm_dim=llm_dim, proprio_dim=heads["PROPRIO_DIM"])
+        for module, part in ((action_head, "action_head"), (proprio_projector, "proprio_projector")):
+            module.load_state_dict(load_component_state(_component_file(name, part)))
+            module.to(device=device, dtype=dtype).eval()
+        setattr(vla, LAYOUT_ATTR, oft_layout(views=2, proprio=True,
+                                             action_slots=heads["NUM_ACTIONS_CHUNK"] * heads["ACTION_DIM"]))
+        _warn_if_causal()
+    vla = vla.to(device).eval()
+    unnorm = resolve_unnorm_key(vla.norm_stats, key)
+    layout = resolve_model(vla, None).layout
+
+    def inputs_for(text: str, image: np.ndarray) -> Any:
+        return processor(text, Image.fromarray(image).convert("RGB")).to(device, dtype=dtype)
+
+    @torch.no_grad()
+    def predictor(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> np.ndarray:
+        text = prompt(instruction)
+        inputs = inputs_for(text, images[0])
+        if not oft:
+            return vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False)[None]
+        wrist = [inputs_for(text, img)["pixel_values"] for img in images[1:]]
+        inputs["pixel_values"] = torch.cat([inputs["pixel_values"], *wrist], dim=1)
+        state = normalize_proprio(proprio, vla.norm_stats[unnorm]["proprio"])
+        actions, _ = vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False, proprio=state,
+                                        proprio_projector=proprio_projector, action_head=action_head)
+        return actions
+
+    def ids(instruction: str) -> list[int]:
+        out = processor.tokenizer(prompt(instruction))["input_ids"]
+        return out[:-1] if out and out[-1] == EMPTY_TOKEN else out
+
+    return Policy(name=name, family=family, model=vla, layout=layout, views=layout.views,
+                  chunk=layout.action_slots // ACTION_DIM if oft else 1, uses_proprio=oft, unnorm_key=unnorm,
+                  device=device, dtype=dtype, predictor=predictor, prompt_ids=ids)
+
+
+def _import_oft_code() -> dict[str, Any]:
+    """OFT's own action head, proprio projector and constants (its hub modeling code imports them too)."""
+    try:
+        from prismatic.models.action_heads import L1RegressionActionHead
+        from prismatic.models.projectors import ProprioProjector
+        from prismatic.vla.constants import ACTION_DIM as OFT_ACTION_DIM
+        from prismatic.vla.constants import NUM_ACTIONS_CHUNK
+        from prismatic.vla.constants import PROPRIO_DIM as OFT_PROPRIO_DIM
+    except ImportError as e:
+        raise JNDPatchError(
+            f"OpenVLA-OFT checkpoints need the openvla-oft code ({e}); install it: {OFT_INSTALL}"
+        ) from e
+    return dict(L1RegressionActionHead=L1RegressionActionHead, ProprioProjector=ProprioProjector,
+                ACTION_DIM=OFT_ACTION_DIM, NUM_ACTIONS_CHUNK=NUM_ACTIONS_CHUNK, PROPRIO_DIM=OFT_PROPRIO_DIM)
+
+
+def _checkpoint_file(name: str, filename: str, required: bool = True) -> str | None:
+    """A file of a local checkpoint directory or of a hub repo (downloaded to the HF cache)."""
+    path = Path(name).expanduser()
+    if path.is_dir():
+        file = path / filename
+        if file.is_file():
+            return str(file)
+        if required:
+            raise JNDPatchError(f"{path} has no {filename}")
+        return None
+    from huggingface_hub import hf_hub_download
+
+    return hf_hub_download(repo_id=name, filename=filename)
+
+
+def _component_file(name: str, part: str) -> str:
+    """``action_head--*_checkpoint.pt`` / ``proprio_projector--*_checkpoint.pt`` of an OFT checkpoint."""
+    if name in OFT_HUB:
+        return _checkpoint_file(name, f"{part}--{OFT_HUB[name][1]}_checkpoint.pt")
+    path = Path(name).expanduser()
+    found = sorted(p for p in path.iterdir() if part in p.name and "checkpoint" in p.name)
+    if len(found) != 1:
+        raise JNDPatchError(
+            f"expected exactly one {part}--*checkpoint* file in {path}, found {[p.name for p in found]}"
+        )
+    return str(found[0])
+
+
+def load_component_state(path: str | Path) -> dict[str, torch.Tensor]:
+    """A ``.pt`` state dict (tensors only, ``weights_only=True``), DDP ``module.`` prefixes stripped."""
+    state = torch.load(path, map_location="cpu", weights_only=True)
+    return {k.removeprefix("module."): v for k, v in state.items()}
+
+
+def _warn_if_causal() -> None:
+    """OFT needs bidirectional attention; stock transformers runs its Llama causal (NOTES section 2)."""
+    from transformers import LlamaConfig, LlamaModel
+
+    cfg = LlamaConfig(vocab_size=8, hidden_size=8, intermediate_size=8, num_hidden_layers=1,
+                      num_attention_heads=1, num_key_value_heads=1)
+    cfg._attn_implementation = "sdpa"
+    with torch.random.fork_rng(devices=[]), torch.no_grad():
+        torch.manual_seed(0)
+        probe = LlamaModel(cfg).eval()
+        x = torch.randn(1, 3, 8)
+        y = x.clone()
+        y[:, -1] += 1
+        first = probe(inputs_embeds=x).last_hidden_state[0, 0]
+        changed = probe(inputs_embeds=y).last_hidden_state[0, 0]
+    if torch.equal(first, changed):
+        warnings.warn(
+            "this transformers runs Llama attention causal, but OpenVLA-OFT was trained bidirectional: its "
+            f"success rate drops. Install OFT's fork: {OFT_INSTALL}",
+            stacklevel=3,
+        )
+
+
+__all__ = [
+    "FAMILIES",
+    "SUITES",
+    "Policy",
+    "detect_family",
+    "detect_family_dir",
+    "family_of",
+    "load_policy",
+    "normalize_proprio",
+    "prompt",
+    "resolve_unnorm_key",
+    "toy_prompt_ids",
+]

@@ -1,0 +1,354 @@
+"""Train an Action-JND estimator against a frozen VLA: ``python -m jnd_patch.estimators.train``.
+
+One CPU or GPU as is; many GPUs data-parallel under ``accelerate launch`` (each rank streams
+every n-th observation of the shards, gradients are averaged by accelerate / DDP). The VLA
+is frozen (bf16 on GPU, fp32 on CPU), the estimator trains in fp32. Checkpoints are estimator
+``.safetensors`` files whose config carries the objective, the data and the step in
+``training``; the optimizer state sits beside them in ``<name>.optim.safetensors`` (tensors +
+JSON metadata, never pickle), and ``--resume`` continues from both.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+import zlib
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
+from torch import nn
+
+from ..errors import JNDPatchError
+from .data import ObservationSample, ShardDataset, describe_shards
+from .io import load_estimator, save_estimator
+from .model import EstimatorConfig, JNDEstimator
+from .objective import Objective, PolicyInputs, is_continuous, jnd_loss
+
+OPTIM_FORMAT_KEY = "jnd_patch.optimizer"
+OPTIM_FORMAT = "adamw/1"
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (the loss weights are in ``objective``)."""
+
+    steps: int = 1000
+    batch_size: int = 8  # observations per rank per optimizer step
+    lr: float = 3e-4
+    weight_decay: float = 0.0
+    grad_clip: float = 1.0
+    objective: Objective = field(default_factory=Objective)
+    views: tuple[int, ...] | None = None  # estimator views to train (None: all)
+    log_every: int = 1
+    save_every: int = 0  # 0: save at the end only
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.steps < 1 or self.batch_size < 1 or self.lr <= 0:
+            raise JNDPatchError(f"steps and batch_size must be >= 1 and lr > 0, got {self}")
+
+
+@dataclass
+class Target:
+    """The frozen VLA and how an observation becomes its inputs."""
+
+    model: nn.Module
+    inputs: Callable[[ObservationSample], PolicyInputs]
+    name: str
+    backbone: str
+    views: int
+    dim: int
+    grid: tuple[int, int] = (16, 16)
+
+    def estimator_config(self, **arch) -> EstimatorConfig:
+        return EstimatorConfig(dim=self.dim, grid=self.grid, views=self.views, backbone=self.backbone, **arch)
+
+
+# ---- targets ------------------------------------------------------------------------------
+def tiny_prompt_ids(instruction: str) -> torch.Tensor:
+    """OpenVLA's prompt for the tiny models, words hashed to ids below the action range (no tokenizer)."""
+    words = f"In: What action should the robot take to {instruction.lower()}?\nOut:".split()
+    ids = [1] + [3 + zlib.crc32(w.encode()) % 31000 for w in words]
+    return torch.tensor([ids], dtype=torch.long)
+
+
+def tiny_target(name: str = "tiny", seed: int = 0) -> Target:
+    """The tiny random OpenVLA-shaped model of ``jnd_patch.tiny`` (``tiny``)."""
+    from .. import tiny
+
+    if name != "tiny":
+        raise JNDPatchError(f"unknown tiny model {name!r}")
+    vla = tiny.TinyOpenVLA(seed=seed)
+
+    def inputs(sample: ObservationSample) -> PolicyInputs:
+        return PolicyInputs(tiny_prompt_ids(sample.instruction), tiny.frames_to_pixel_values(sample.frames_tensor()))
+
+    return Target(vla, inputs, name, "openvla", 1, vla.config.hidden_size)
+
+
+def load_target(name: str, seed: int = 0) -> Target:
+    """A policy by name: ``tiny`` here; hub ids and ``tiny-oft`` through ``jnd_patch.adapters``."""
+    if name == "tiny":
+        return tiny_target(name, seed)
+    try:
+        from ..adapters import load_policy  # written alongside (issue 6)
+    except ImportError as exc:
+        raise JNDPatchError(f"policy {name!r} needs jnd_patch.adapters, which is not available ({exc})") from exc
+    policy = load_policy(name)
+    return Target(policy.model, policy.training_inputs, name, policy.backbone, policy.views,
+                  policy.model.config.hidden_size if hasattr(policy.model.config, "hidden_size")
+                  else policy.hidden_size)
+
+
+def prepare_vla(vla: nn.Module, device: torch.device) -> nn.Module:
+    """Frozen, eval mode, bf16 on GPU and fp32 on CPU."""
+    dtype = torch.bfloat16 if device.type == "cuda" else torch.float32
+    return vla.to(device=device, dtype=dtype).eval().requires_grad_(False)
+
+
+def _to(inputs: PolicyInputs, vla: nn.Module) -> PolicyInputs:
+    p = next(vla.parameters())
+    return PolicyInputs(inputs.input_ids.to(p.device), inputs.pixel_values.to(p.device, p.dtype),
+                        None if inputs.proprio is None else inputs.proprio.to(p.device, p.dtype))
+
+
+# ---- optimizer state as safetensors -------------------------------------------------------
+def optimizer_path(checkpoint: str | os.PathLike) -> Path:
+    p = Path(checkpoint)
+    return p.with_name(p.name.removesuffix(".safetensors") + ".optim.safetensors")
+
+
+def save_optimizer(opt: torch.optim.Optimizer, path: str | os.PathLike) -> None:
+    """Tensors of the optimizer state + its scalars / param groups as JSON metadata."""
+    sd = opt.state_dict()
+    tensors, scalars = {}, {}
+    for pid, st in sd["state"].items():
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"{pid}.{k}"] = v.detach().cpu().contiguous()
+            else:
+                scalars[f"{pid}.{k}"] = v
+    meta = {OPTIM_FORMAT_KEY: OPTIM_FORMAT, "param_groups": json.dumps(sd["param_groups"]),
+            "scalars": json.dumps(scalars)}
+    save_file(tensors, os.fspath(path), metadata=meta)
+
+
+def load_optimizer(opt: torch.optim.Optimizer, path: str | os.PathLike) -> None:
+    with safe_open(os.fspath(path), framework="pt") as f:
+        meta = f.metadata() or {}
+        if meta.get(OPTIM_FORMAT_KEY) != OPTIM_FORMAT:
+            raise JNDPatchError(f"{path} is not a jnd-patch optimizer state (saved by save_optimizer)")
+        state: dict[int, dict] = {}
+        for key in f.keys():
+            pid, name = key.split(".", 1)
+            state.setdefault(int(pid), {})[name] = f.get_tensor(key)
+    for key, v in json.loads(meta["scalars"]).items():
+        pid, name = key.split(".", 1)
+        state.setdefault(int(pid), {})[name] = v
+    opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+
+
+def _atomic(save: Callable[[Path], None], path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    save(tmp)
+    os.replace(tmp, path)
+
+
+# ---- training loop ------------------------------------------------------------------------
+def _batches(data: Iterable[ObservationSample], size: int) -> Iterator[list[ObservationSample]]:
+    it = iter(data)
+    while True:
+        batch = [s for _, s in zip(range(size), it, strict=False)]
+        if len(batch) < size:
+            raise JNDPatchError(
+                f"the observation stream ran out after a partial batch ({len(batch)} < {size}); "
+                "stream with loop=True or lower the steps"
+            )
+        yield batch
+
+
+def _accelerator(cpu: bool):
+    try:
+        from accelerate import Accelerator
+    except ImportError as exc:
+        raise JNDPatchError("estimator training needs accelerate: pip install 'jnd-patch[train]'") from exc
+    return Accelerator(cpu=cpu)
+
+
+def train(target: Target, data: Iterable[ObservationSample], estimator: JNDEstimator, config: TrainConfig, *,
+          out: str | os.PathLike | None = None, start_step: int = 0, optimizer_state: str | os.PathLike | None = None,
+          accelerator=None, provenance: dict | None = None, progress: bool = True,
+          log_file: str | os.PathLike | None = None) -> list[dict]:
+    """Run ``config.steps - start_step`` optimizer steps; returns the per-step log (main process).
+
+    Only the estimator's parameters are optimised; ``target.model`` is frozen in place.
+    """
+    acc = accelerator or _accelerator(cpu=not torch.cuda.is_available())
+    torch.manual_seed(config.seed + start_step)
+    vla = prepare_vla(target.model, acc.device)
+    estimator = estimator.to(acc.device, torch.float32).train()
+    bare = estimator
+    opt = torch.optim.AdamW(estimator.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    if optimizer_state is not None:
+        load_optimizer(opt, optimizer_state)
+    wrapped, opt = acc.prepare(estimator, opt)
+    history: list[dict] = []
+    log = open(log_file, "a") if (log_file and acc.is_main_process) else None  # noqa: SIM115
+    from tqdm.auto import tqdm
+
+    bar = tqdm(total=config.steps, initial=start_step, disable=not (progress and acc.is_main_process),
+               desc="train estimator", dynamic_ncols=True)
+    batches = _batches(data, config.batch_size)
+    try:
+        for step in range(start_step + 1, config.steps + 1):
+            t0 = time.perf_counter()
+            sums: dict[str, float] = {}
+            for i, sample in enumerate(next(batches)):
+                sync = i == config.batch_size - 1
+                with nullcontext() if sync else acc.no_sync(wrapped):
+                    terms = jnd_loss(vla, wrapped, _to(target.inputs(sample), vla), config.objective,
+                                     config.views, config_of=bare)
+                    acc.backward(terms.loss / config.batch_size)
+                row = {"loss": float(terms.loss.detach()), "d_act": sum(terms.d_act.values()),
+                       "M": sum(terms.magnitude.values()) / len(terms.magnitude),
+                       "score_abs": terms.score_abs, "score_rel": terms.score_rel}
+                for v in terms.d_act:
+                    row[f"d_act_view{v}"], row[f"M_view{v}"] = terms.d_act[v], terms.magnitude[v]
+                for k, v in row.items():
+                    sums[k] = sums.get(k, 0.0) + v / config.batch_size
+            if config.grad_clip > 0:
+                acc.clip_grad_norm_(wrapped.parameters(), config.grad_clip)
+            opt.step()
+            opt.zero_grad(set_to_none=True)
+            keys = sorted(sums)
+            means = acc.reduce(torch.tensor([sums[k] for k in keys], device=acc.device), reduction="mean")
+            entry = {"step": step, **{k: float(v) for k, v in zip(keys, means.tolist(), strict=True)},
+                     "sec": time.perf_counter() - t0}
+            if acc.is_main_process:
+                history.append(entry)
+                if log is not None:
+                    log.write(json.dumps(entry) + "\n")
+                    log.flush()
+                if step % config.log_every == 0 or step == config.steps:
+                    bar.set_postfix(loss=f"{entry['loss']:.4f}", d_act=f"{entry['d_act']:.4f}",
+                                    M=f"{entry['M']:.3f}", abs=f"{entry['score_abs']:.3f}",
+                                    rel=f"{entry['score_rel']:.3f}")
+            bar.update(1)
+            if out is not None and (step == config.steps or (config.save_every and step % config.save_every == 0)):
+                acc.wait_for_everyone()
+                if acc.is_main_process:
+                    save_checkpoint(acc.unwrap_model(wrapped), opt, out, step, config, provenance or {},
+                                    world_size=acc.num_processes)
+    finally:
+        bar.close()
+        if log is not None:
+            log.close()
+    bare.eval()
+    return history
+
+
+def save_checkpoint(estimator: JNDEstimator, opt: torch.optim.Optimizer, out: str | os.PathLike, step: int,
+                    config: TrainConfig, provenance: dict, world_size: int = 1) -> None:
+    """Estimator file (training provenance in its config) + optimizer state beside it."""
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    training = {
+        **provenance,
+        "objective": config.objective.to_dict(),
+        "views_trained": list(config.views) if config.views is not None else list(range(estimator.config.views)),
+        "step": step, "steps": config.steps, "batch_size": config.batch_size, "world_size": world_size,
+        "lr": config.lr, "weight_decay": config.weight_decay, "grad_clip": config.grad_clip, "seed": config.seed,
+    }
+    estimator.config = dataclasses.replace(estimator.config, training=training)
+    _atomic(lambda p: save_estimator(estimator, p), out)
+    _atomic(lambda p: save_optimizer(opt, p), optimizer_path(out))
+
+
+# ---- CLI ----------------------------------------------------------------------------------
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m jnd_patch.estimators.train", description=__doc__.split("\n")[0])
+    p.add_argument("--policy", required=True, help="tiny, tiny-oft, or a hub id / local path (see jnd_patch.adapters)")
+    p.add_argument("--data", required=True, nargs="+", help="observation shard directories or files")
+    p.add_argument("--out", required=True, help="estimator checkpoint to write (.safetensors)")
+    p.add_argument("--resume", help="estimator checkpoint to continue from (its optimizer state beside it)")
+    p.add_argument("--steps", type=int, default=1000)
+    p.add_argument("--batch-size", type=int, default=8, help="observations per process per step")
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--weight-decay", type=float, default=0.0)
+    p.add_argument("--grad-clip", type=float, default=1.0)
+    p.add_argument("--lambda-act", type=float, default=1.0)
+    p.add_argument("--lambda-mag", type=float, nargs="+", default=None,
+                   help="one value, or one per view (primary first); default 0.01 (OpenVLA) / 3e-4 5e-4 (OFT)")
+    p.add_argument("--lambda-p", type=float, default=1.0)
+    p.add_argument("--lambda-r", type=float, default=1.0)
+    p.add_argument("--lambda-g", type=float, default=1.0)
+    p.add_argument("--support", choices=("bins", "vocab"), default="bins", help="KL over the 256 bins or the vocab")
+    p.add_argument("--views", type=int, nargs="+", default=None, help="train only these estimator views")
+    p.add_argument("--reduction", type=int, default=16)
+    p.add_argument("--n-spatial", type=int, default=2)
+    p.add_argument("--n-mixing", type=int, default=2)
+    p.add_argument("--bound", type=float, default=1.0)
+    p.add_argument("--save-every", type=int, default=0)
+    p.add_argument("--log-every", type=int, default=1)
+    p.add_argument("--log-file", help="append one JSON line per step")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cpu", action="store_true", help="train on CPU even if a GPU is present")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    acc = _accelerator(cpu=args.cpu or not torch.cuda.is_available())
+    target = load_target(args.policy, seed=args.seed)
+    start, optim_state = 0, None
+    if args.resume:
+        estimator = load_estimator(args.resume)
+        start = int(estimator.config.training.get("step", 0))
+        if estimator.config.dim != target.dim or estimator.config.views != target.views:
+            raise JNDPatchError(f"{args.resume} was trained for dim {estimator.config.dim} / "
+                                f"{estimator.config.views} view(s), {args.policy} has {target.dim} / {target.views}")
+        candidate = optimizer_path(args.resume)
+        optim_state = candidate if candidate.is_file() else None
+        if optim_state is None and acc.is_main_process:
+            print(f"note: no optimizer state at {candidate}; resuming with a fresh AdamW state", file=sys.stderr)
+    else:
+        estimator = JNDEstimator(target.estimator_config(reduction=args.reduction, n_spatial=args.n_spatial,
+                                                         n_mixing=args.n_mixing, bound=args.bound))
+    mag = args.lambda_mag or ([3e-4, 5e-4][: target.views] if is_continuous(target.model) else [0.01])
+    objective = Objective(lambda_act=args.lambda_act, lambda_mag=tuple(mag), support=args.support,
+                          lambda_p=args.lambda_p, lambda_r=args.lambda_r, lambda_g=args.lambda_g)
+    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
+                         grad_clip=args.grad_clip, objective=objective,
+                         views=tuple(args.views) if args.views else None, log_every=args.log_every,
+                         save_every=args.save_every, seed=args.seed)
+    if start >= config.steps:
+        raise JNDPatchError(f"{args.resume} is already at step {start}; pass --steps > {start} to continue")
+    data = ShardDataset(args.data, shuffle=True, seed=args.seed + start, loop=True,
+                        rank=acc.process_index, world_size=acc.num_processes)
+    provenance = {"policy": args.policy, "data": describe_shards(args.data),
+                  "resumed_from": os.fspath(args.resume) if args.resume else None}
+    hist = train(target, data, estimator, config, out=args.out, start_step=start, optimizer_state=optim_state,
+                 accelerator=acc, provenance=provenance, progress=not args.no_progress, log_file=args.log_file)
+    if acc.is_main_process and hist:
+        last = hist[-1]
+        print(f"saved {args.out} at step {last['step']}: loss {last['loss']:.4f}, D_act {last['d_act']:.4f}, "
+              f"M {last['M']:.3f}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
+
+
+__all__ = ["Target", "TrainConfig", "load_optimizer", "load_target", "main", "save_checkpoint", "save_optimizer",
+           "tiny_prompt_ids", "tiny_target", "train"]

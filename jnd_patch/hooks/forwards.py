@@ -1,0 +1,158 @@
+"""Patched Llama decoder-layer and attention forwards (stale-KV reuse and pruning).
+
+During a planned forward, each layer ``i >= plan.own_from`` runs here instead of in
+transformers. KV reuse: positions reused at a controlled layer leave the hidden-state
+sequence (no Q/K/V/O/MLP work for them from then on), their keys/values are the
+previous step's, and the recomputed positions refresh the store. Pruning: pruned
+positions leave the sequence at the pruning layer and never reach the KV cache of the
+later layers; the decode steps on that ragged cache run here too, with masks sized to
+each layer's cache. A prefill's last layer puts the sequence back into its original
+layout. Every other call (unplanned decode steps, early layers, no plan) goes to the
+original forward untouched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ..errors import UnsupportedModelError
+from ..selection import attention_probs, mean_entropy
+from ..state import StepPlan
+from . import compat
+
+
+def layer_forward(layer: nn.Module, idx: int, get_plan: Callable[[], StepPlan | None]):
+    """Factory for ``replace_forward``: the decoder-layer forward of layer ``idx``."""
+
+    def make(original: Callable) -> Callable:
+        def forward(hidden_states: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
+            plan = get_plan()
+            if plan is None or idx < plan.own_from:
+                return original(hidden_states, *args, **kwargs)
+            if args:
+                raise UnsupportedModelError(
+                    "decoder layer called with positional arguments (gradient checkpointing?); "
+                    "jnd-patch runs at inference only: call model.eval() and disable checkpointing"
+                )
+            return _layer_step(layer, idx, plan, hidden_states, kwargs)
+
+        return forward
+
+    return make
+
+
+def attention_forward(attn: nn.Module, idx: int):
+    """Factory for ``replace_forward``: the attention forward of layer ``idx``."""
+
+    def make(original: Callable) -> Callable:
+        def forward(hidden_states: torch.Tensor, *args: Any, jnd_plan: StepPlan | None = None,
+                    jnd_cache: Any = None, **kwargs: Any) -> Any:
+            if jnd_plan is None:
+                return original(hidden_states, *args, **kwargs)
+            return _attention_step(attn, idx, jnd_plan, jnd_cache, hidden_states)
+
+        return forward
+
+    return make
+
+
+def _layer_step(layer: nn.Module, idx: int, plan: StepPlan, hidden: torch.Tensor, kwargs: dict) -> Any:
+    if idx in plan.drop:
+        hidden = hidden.index_select(1, plan.drop[idx])
+    residual = hidden
+    attn_out = layer.self_attn(
+        layer.input_layernorm(hidden), jnd_plan=plan, jnd_cache=compat.find_cache(kwargs)
+    )
+    hidden = residual + attn_out
+    hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))
+    if idx == plan.last_layer and plan.prefill:
+        hidden = _restore_layout(plan, hidden)
+    return compat.layer_output(hidden, kwargs)
+
+
+def _restore_layout(plan: StepPlan, hidden: torch.Tensor) -> torch.Tensor:
+    """Full-length output in the original layout.
+
+    Reused positions get the previous step's last-layer output; pruned positions are
+    exact zeros (zero after the final RMSNorm too, zero logits), which no read-out at
+    fixed offsets can take for content.
+    """
+    kept = plan.kept[plan.last_layer]
+    if kept.numel() != plan.seq_len:
+        full = hidden.new_zeros(hidden.shape[0], plan.seq_len, hidden.shape[-1])
+        full.index_copy_(1, kept, hidden)
+        reused = plan.reused[plan.last_layer]
+        if reused.numel():
+            full.index_copy_(1, plan.vis_start + reused, plan.prev_final.index_select(1, reused).to(hidden.dtype))
+        hidden = full
+    if plan.reusing:
+        plan.final_visual = hidden[:, plan.vis_start : plan.vis_start + plan.num_visual].detach()
+    return hidden
+
+
+def _scatter_stale(fresh: torch.Tensor, stale: torch.Tensor, plan: StepPlan, idx: int) -> torch.Tensor:
+    """(B, KV, n, hd) fresh states at kept positions + stale visual states -> (B, KV, L, hd)."""
+    reused = plan.reused[idx]
+    if not reused.numel():
+        return fresh
+    full = fresh.new_empty(fresh.shape[0], fresh.shape[1], plan.seq_len, fresh.shape[-1])
+    full.index_copy_(2, plan.kept[idx], fresh)
+    full.index_copy_(2, plan.vis_start + reused, stale.index_select(2, reused).to(fresh.dtype))
+    return full
+
+
+def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, cache: Any, x: torch.Tensor) -> torch.Tensor:
+    b, n, _ = x.shape
+    hd = attn.head_dim
+    q = attn.q_proj(x).view(b, n, -1, hd).transpose(1, 2)
+    k = attn.k_proj(x).view(b, n, -1, hd).transpose(1, 2)
+    v = attn.v_proj(x).view(b, n, -1, hd).transpose(1, 2)
+    q, k = compat.apply_rotary_pos_emb(q, k, *plan.rope[idx])
+    keys, values = k, v
+    if plan.reusing:
+        stale_k, stale_v = plan.prev_kv.get(idx, (None, None))
+        keys, values = _scatter_stale(k, stale_k, plan, idx), _scatter_stale(v, stale_v, plan, idx)
+        vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
+        plan.new_kv[idx] = (keys[:, :, vis].detach(), values[:, :, vis].detach())
+    if cache is not None:
+        keys, values = cache.update(keys, values, idx)
+    groups = q.shape[1] // keys.shape[1]
+    keys, values = compat.repeat_kv(keys, groups), compat.repeat_kv(values, groups)
+    mask = plan.mask.get(idx)
+    if mask is None:  # rows == keys: causal over the rows (or bidirectional); else one query sees all
+        out = F.scaled_dot_product_attention(q, keys, values, is_causal=plan.causal and keys.shape[2] == n)
+    else:
+        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
+    _record(plan, idx, q[0].detach(), keys[0].detach())
+    return attn.o_proj(out.transpose(1, 2).reshape(b, n, -1))
+
+
+def _record(plan: StepPlan, idx: int, q: torch.Tensor, keys: torch.Tensor) -> None:
+    """Attention rows the selection of the next step reads, from q and k (never output_attentions).
+
+    Only layers whose keys are the full sequence record (KV reuse keeps them full; pruning
+    records before its cut).
+    """
+    vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
+    kept = plan.kept[idx]
+    if idx in plan.text_rows and (plan.reusing or idx == plan.rank_layer):
+        probs = attention_probs(q[:, plan.text_rows[idx]], keys, plan.text_pos, plan.causal)
+        if plan.reusing:
+            plan.entropy[idx] = mean_entropy(probs)
+            if idx == plan.attn_layer:
+                plan.attention = probs.mean(dim=(0, 1))[vis]
+        if idx == plan.rank_layer:
+            plan.rank_rows["text_rows"] = probs.mean(dim=0)[:, vis]
+            last = attention_probs(q[:, -1:], keys, kept[-1:], plan.causal)
+            plan.rank_rows["last_row"] = last.mean(dim=(0, 1))[vis]
+    rows = plan.action_rows.get(idx)
+    if rows is not None and rows.numel():
+        probs = attention_probs(q[:, rows], keys, kept[rows], plan.causal)
+        total = probs.mean(dim=0)[:, vis].sum(dim=0)
+        plan.action_sum = total if plan.action_sum is None else plan.action_sum + total
+        plan.action_count += rows.numel()

@@ -1,0 +1,458 @@
+"""LIBERO rollouts: the episode loop of the public evaluation, and the driver behind
+``examples/libero_rollout.py`` (settings sweep, sharding, resumable JSONL records, tables).
+
+``run_episode`` is also the loop that estimator-training data collection builds on: its
+``on_query`` callback sees every observation exactly as the model sees it.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+import traceback
+from collections import deque
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from torch import nn
+
+from ..errors import JNDPatchError
+from ..layout import VisualLayout
+from . import protocol
+from .env import LiberoTask, load_tasks
+from .metrics import TIMING_NAMES, PrefillMeter, QueryStats, QueryTimer, query_stats
+from .records import append_record, episode_key, owns, read_records, shard_file
+from .tables import TINY_WARNING, markdown, summarize, write_results
+
+TINY_MODELS = ("tiny", "tiny-oft")
+VANILLA = "none"
+DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
+
+
+class Policy(Protocol):
+    """What ``jnd_patch.adapters.load_policy`` returns (the part the rollout uses)."""
+
+    family: str
+    model: nn.Module
+    layout: VisualLayout | None
+    views: int
+    chunk: int
+    uses_proprio: bool
+
+    def predict(self, images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> np.ndarray: ...
+
+
+@dataclass
+class Observation:
+    """One model query's input: ``images`` preprocessed as the model sees them (224x224x3 uint8,
+    primary then wrist), the instruction, the 8-d proprio state (None if the policy reads none)
+    and the policy step (0-based, after the wait steps)."""
+
+    images: list[np.ndarray]
+    instruction: str
+    proprio: np.ndarray | None
+    step: int
+
+
+@dataclass
+class EpisodeResult:
+    success: bool = False
+    steps: int = 0  # policy steps executed (wait steps excluded)
+    queries: list[QueryStats] = field(default_factory=list)
+    timing: str = "wall_clock"
+
+
+def _device_of(model: nn.Module) -> torch.device:
+    return next(model.parameters()).device
+
+
+def run_episode(policy: Policy, task: LiberoTask, trial: int, *, handle: Any = None, max_steps: int | None = None,
+                on_query: Callable[[Observation], None] | None = None, recorder: Any = None,
+                meter: PrefillMeter | None = None, timer: QueryTimer | None = None,
+                result: EpisodeResult | None = None) -> EpisodeResult:
+    """Roll out trial ``trial`` of ``task`` (a :class:`~jnd_patch.libero.env.LiberoTask`, whose
+    environment is created once and reused) exactly as the public evaluation does.
+
+    Reset, ``set_init_state(init_states[trial])``, 10 no-op steps, then up to ``max_steps``
+    (default: the suite's limit) policy steps; a new query whenever the action chunk is used
+    up; gripper post-processed; success when the environment reports done. ``handle`` (a
+    ``jnd_patch.apply`` handle on ``policy.model``) is reset first and read after each query;
+    ``recorder`` (``jnd_patch.viz.EpisodeRecorder``) gets ``add(handle, query_index)``. Pass
+    ``result`` to keep what was measured if the episode raises.
+    """
+    result = EpisodeResult() if result is None else result
+    own_meter = meter is None
+    meter = PrefillMeter(policy.model, policy.layout) if own_meter else meter
+    timer = QueryTimer(_device_of(policy.model)) if timer is None else timer
+    result.timing = timer.method
+    limit = task.max_steps if max_steps is None else max_steps
+    if handle is not None:
+        handle.reset()
+    try:
+        obs = task.reset(trial)
+        env = task.env()
+        for _ in range(protocol.WAIT_STEPS):
+            obs, _, _, _ = env.step(list(protocol.DUMMY_ACTION))
+        queue: deque[np.ndarray] = deque()
+        while result.steps < limit:
+            if not queue:
+                images = [protocol.preprocess_image(im) for im in protocol.camera_images(obs, policy.views)]
+                proprio = protocol.proprio_state(obs) if policy.uses_proprio else None
+                ob = Observation(images=images, instruction=task.instruction, proprio=proprio, step=result.steps)
+                if on_query is not None:
+                    on_query(ob)
+                actions, ms = timer(lambda ob=ob: policy.predict(ob.images, ob.instruction, ob.proprio))
+                result.queries.append(query_stats(handle.last_step if handle is not None else None, ms, meter))
+                if recorder is not None and handle is not None:
+                    recorder.add(handle, len(result.queries) - 1)
+                queue.extend(protocol.postprocess_gripper(np.asarray(actions).reshape(-1, 7)))
+            obs, _, done, _ = env.step(queue.popleft().tolist())
+            result.steps += 1
+            if done:
+                result.success = True
+                break
+    finally:
+        if own_meter:
+            meter.close()
+    return result
+
+
+# ---- the driver ----------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Setting:
+    """One row of the tables: a compression policy, its ratio and ranker (vanilla: none, 0, -)."""
+
+    policy: str
+    ratio: float
+    ranker: str
+
+    @property
+    def label(self) -> str:
+        return "vanilla" if self.policy == VANILLA else f"{self.policy}_{self.ratio:g}_{self.ranker}"
+
+
+@dataclass
+class RolloutConfig:
+    """Everything ``examples/libero_rollout.py`` takes (its flags, one to one)."""
+
+    model: str = "tiny"  # "tiny", "tiny-oft", hub id or local path; "{suite}" -> e.g. libero-spatial
+    suites: list[str] = field(default_factory=lambda: ["libero_spatial"])
+    task_ids: list[int] | None = None
+    trials: int = protocol.TRIALS_PER_TASK
+    policies: list[str] = field(default_factory=lambda: ["strict_guarded"])
+    ratios: list[float] = field(default_factory=lambda: [0.6])
+    rankers: list[str] = field(default_factory=lambda: ["jnd"])
+    estimator: str | None = None  # path; "{suite}" expands as in model
+    seed: int = protocol.EVAL_SEED
+    device: str = "auto"
+    dtype: str = "auto"
+    max_steps: int | None = None
+    out: Path = Path("out/libero")
+    shard: tuple[int, int] = (0, 1)
+    save_frames: Path | None = None
+    save_every: int = 1
+    retry_errors: bool = False
+    progress: bool = True
+
+    def settings(self) -> list[Setting]:
+        out = [Setting(VANILLA, 0.0, "-")] if VANILLA in self.policies else []
+        out += [Setting(p, float(r), k) for p in self.policies if p != VANILLA for r in self.ratios
+                for k in self.rankers]
+        return out
+
+
+def check_config(cfg: RolloutConfig) -> None:
+    """Refuse bad flags before anything slow is loaded."""
+    for suite in cfg.suites:
+        protocol.suite_spec(suite)
+    if not cfg.policies:
+        raise JNDPatchError("--policy: name at least one of none, soft, strict_guarded, budgeted")
+    compress = any(p != VANILLA for p in cfg.policies)
+    if compress and "jnd" in cfg.rankers and not cfg.estimator:
+        raise JNDPatchError(
+            "ranker 'jnd' (the default) needs an Action-JND estimator: pass --estimator PATH (a .safetensors "
+            "file written by jnd_patch.save_estimator, trained for this checkpoint), or choose another ranker, "
+            "e.g. --ranker vla_cache or --ranker random"
+        )
+    if cfg.trials < 1 or (cfg.max_steps is not None and cfg.max_steps < 1) or cfg.save_every < 1:
+        raise JNDPatchError("--trials, --max-steps and --save-every must be positive")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto``: CUDA if present (``cuda:LOCAL_RANK`` under accelerate), else CPU; CUDA asked for but absent is refused."""
+    if name == "auto":
+        name = "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        dev = torch.device(name)
+    except RuntimeError as exc:
+        raise JNDPatchError(f"--device {name!r} is not a torch device ({exc}); use cpu, cuda or cuda:N") from exc
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise JNDPatchError(
+                f"--device {name}: CUDA is not available here (torch {torch.__version__}, "
+                "torch.cuda.is_available() is False); use --device cpu, or a CUDA build of torch on a GPU machine"
+            )
+        if dev.index is None:
+            dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
+    return dev
+
+
+def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
+    if name == "auto":
+        return torch.bfloat16 if device.type == "cuda" else torch.float32
+    if name not in DTYPES:
+        raise JNDPatchError(f"--dtype {name!r}: use one of auto, {', '.join(DTYPES)}")
+    return DTYPES[name]
+
+
+def expand(template: str | None, suite: str) -> str | None:
+    """``{suite}`` -> the hub spelling of the suite (``libero_spatial`` -> ``libero-spatial``)."""
+    return None if template is None else template.replace("{suite}", suite.replace("_", "-"))
+
+
+def default_loader(name: str, *, device: torch.device, dtype: torch.dtype, suite: str) -> Policy:
+    from ..adapters import load_policy
+
+    return load_policy(name, device=device, dtype=dtype, suite=suite, unnorm_key=suite)
+
+
+@dataclass
+class _Loaded:
+    name: str
+    policy: Policy
+    estimator: Any
+    meter: PrefillMeter
+    timer: QueryTimer
+    random_weights: bool
+
+
+class _StopRun(Exception):
+    """A second Ctrl-C: stop after what is recorded."""
+
+
+class Rollout:
+    """One run of the driver (see :func:`run`)."""
+
+    def __init__(self, cfg: RolloutConfig, loader: Callable[..., Policy] = default_loader) -> None:
+        check_config(cfg)
+        self.cfg, self.loader = cfg, loader
+        self.device = resolve_device(cfg.device)
+        self.dtype = resolve_dtype(cfg.dtype, self.device)
+        self.out = Path(cfg.out)
+        self.path = shard_file(self.out, cfg.shard)
+        self.loaded: _Loaded | None = None
+        self.recorder = None
+        if cfg.save_frames is not None:
+            from ..viz import EpisodeRecorder
+
+            self.recorder = EpisodeRecorder(cfg.save_frames, every=cfg.save_every)
+        self._noted: set[str] = set()
+        self.succeeded = self.finished = 0
+
+    # ---- loading ------------------------------------------------------------------------
+    def load(self, suite: str) -> _Loaded:
+        """The policy for ``suite`` (reloaded only when ``{suite}`` gives another checkpoint)."""
+        name = expand(self.cfg.model, suite)
+        if self.loaded is not None and self.loaded.name == name:
+            return self.loaded
+        if self.loaded is not None:
+            self.loaded.meter.close()
+            self.loaded = None
+            if self.device.type == "cuda":
+                torch.cuda.empty_cache()
+        policy = self.loader(name, device=self.device, dtype=self.dtype, suite=suite)
+        estimator = None
+        est_path = expand(self.cfg.estimator, suite)
+        if est_path and any(s.policy != VANILLA for s in self.cfg.settings()):
+            from ..estimators import load_estimator
+
+            estimator = load_estimator(est_path, device=self.device)
+        self._preflight(name, policy, estimator, est_path)
+        loaded = _Loaded(name, policy, estimator, PrefillMeter(policy.model, policy.layout),
+                         QueryTimer(_device_of(policy.model)),
+                         name in TINY_MODELS or bool(getattr(policy, "random_weights", False)))
+        self._warm_up(loaded, suite)
+        self.loaded = loaded
+        self._say(f"model {name}: {policy.family}, {policy.views} view(s), chunk {policy.chunk}, "
+                  f"{self.device} {str(self.dtype).removeprefix('torch.')}; latency by "
+                  f"{TIMING_NAMES[loaded.timer.method]}")
+        if loaded.random_weights:
+            self._say(TINY_WARNING.replace("**", ""))
+        return loaded
+
+    def _preflight(self, name: str, policy: Policy, estimator: Any, est_path: str | None) -> None:
+        """Apply and remove every setting once, so a bad setting fails now, not after hours."""
+        from ..patch import apply
+
+        for s in self.cfg.settings():
+            if s.policy == VANILLA:
+                continue
+            try:
+                apply(policy.model, estimator, policy=s.policy, ratio=s.ratio, ranker=s.ranker,
+                      layout=policy.layout, seed=self.cfg.seed).remove()
+            except JNDPatchError as exc:
+                raise type(exc)(
+                    f"setting {s.label} on --model {name}" + (f" with --estimator {est_path}" if est_path else "")
+                    + f": {exc}"
+                ) from exc
+
+    def _warm_up(self, loaded: _Loaded, suite: str) -> None:
+        """One untimed query (lazy initialisation, CUDA kernels) before anything is measured."""
+        p = loaded.policy
+        blank = [np.full((protocol.MODEL_RESOLUTION, protocol.MODEL_RESOLUTION, 3), 127, np.uint8)] * p.views
+        p.predict(blank, "warm up", np.zeros(8) if p.uses_proprio else None)
+
+    def _say(self, text: str) -> None:
+        from tqdm import tqdm
+
+        tqdm.write(text)
+
+    # ---- the loop -----------------------------------------------------------------------
+    def run(self) -> list[dict[str, Any]]:
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        tasks = {s: load_tasks(s, cfg.task_ids) for s in cfg.suites}
+        for s, ts in tasks.items():
+            for t in ts:
+                if cfg.trials > t.num_trials:
+                    raise JNDPatchError(f"--trials {cfg.trials}: {s} task {t.task_id} has {t.num_trials} initial states")
+        done = {r["key"]: r for r in read_records(self.out)}
+        pairs = [(t, trial) for s in cfg.suites for t in tasks[s] for trial in range(cfg.trials)]
+        mine = [p for i, p in enumerate(pairs) if owns(i, cfg.shard)]
+        todo = [(t, trial, s) for t, trial in mine for s in cfg.settings() if self._needed(done, t, trial, s)]
+        self._say(f"{len(todo)} episode(s) to run in shard {cfg.shard[0]}/{cfg.shard[1]} "
+                  f"({len(mine) * len(cfg.settings()) - len(todo)} already recorded in {self.out}); "
+                  f"records -> {self.path}")
+        bar = tqdm(total=len(todo), unit="episode", disable=not cfg.progress, dynamic_ncols=True)
+        try:
+            for task in dict.fromkeys(t for t, _, _ in todo):
+                loaded = self.load(task.suite)
+                for setting in dict.fromkeys(s for t, _, s in todo if t is task):
+                    trials = [tr for t, tr, s in todo if t is task and s == setting]
+                    with self._patched(loaded, setting) as handle:
+                        for trial in trials:
+                            self._episode(loaded, task, trial, setting, handle)
+                            bar.update(1)
+                            bar.set_postfix_str(f"success {self.succeeded}/{self.finished} "
+                                                f"({100 * self.succeeded / self.finished:.1f}%)")
+                task.close()
+        except _StopRun:
+            self._say("stopped by a second Ctrl-C; every finished episode is recorded, rerun to resume")
+        finally:
+            bar.close()
+            for ts in tasks.values():
+                for t in ts:
+                    t.close()
+        return self.report()
+
+    def _needed(self, done: dict[str, dict], task: LiberoTask, trial: int, s: Setting) -> bool:
+        rec = done.get(self._key(task, trial, s))
+        return rec is None or (self.cfg.retry_errors and rec["error"] is not None)
+
+    def _key(self, task: LiberoTask, trial: int, s: Setting) -> str:
+        return episode_key(model=self.cfg.model, suite=task.suite, task_id=task.task_id, trial=trial, policy=s.policy,
+                           ratio=s.ratio, ranker=s.ranker, seed=self.cfg.seed, max_steps=self.cfg.max_steps)
+
+    @contextmanager
+    def _patched(self, loaded: _Loaded, s: Setting) -> Iterator[Any]:
+        if s.policy == VANILLA:
+            yield None
+            return
+        from ..patch import apply
+
+        handle = apply(loaded.policy.model, loaded.estimator, policy=s.policy, ratio=s.ratio, ranker=s.ranker,
+                       layout=loaded.policy.layout, seed=self.cfg.seed)
+        try:
+            yield handle
+        finally:
+            handle.remove()
+
+    def _episode(self, loaded: _Loaded, task: LiberoTask, trial: int, s: Setting, handle: Any) -> None:
+        recorder = self.recorder if handle is not None else None
+        if self.recorder is not None and handle is None and "frames" not in self._noted:
+            self._noted.add("frames")
+            self._say("--save-frames: vanilla episodes have no compression to show; their frames are not saved")
+        result, error, interrupted = EpisodeResult(), None, False
+        t0 = time.perf_counter()
+        try:
+            run_episode(loaded.policy, task, trial, handle=handle, max_steps=self.cfg.max_steps, recorder=recorder,
+                        meter=loaded.meter, timer=loaded.timer, result=result)
+        except KeyboardInterrupt:
+            error, interrupted = "KeyboardInterrupt: interrupted by the user (Ctrl-C)", True
+            task.close()
+        except Exception as exc:  # one crashed episode is a recorded failure; the run goes on
+            error = f"{type(exc).__name__}: {exc}\n{traceback.format_exc(limit=-4)}"
+            task.close()
+            self._say(f"{task.suite} task {task.task_id} trial {trial} {s.label}: crashed, recorded as failed: "
+                      f"{type(exc).__name__}: {exc}")
+        frames = None
+        if recorder is not None and len(recorder):
+            outcome = "success" if result.success else "failure"
+            name = f"{task.suite}_task{task.task_id}_trial{trial}_{s.policy}_{s.ratio:g}_{s.ranker}_{outcome}"
+            frames = str(recorder.finish(name))
+        self._record(loaded, task, trial, s, result, error, frames, time.perf_counter() - t0)
+        if interrupted:
+            self._wait_for_second_interrupt(task, trial)
+
+    def _wait_for_second_interrupt(self, task: LiberoTask, trial: int) -> None:
+        self._say(f"Ctrl-C: {task.suite} task {task.task_id} trial {trial} recorded as failed (interrupted). "
+                  "Press Ctrl-C again within 3 s to stop the run; otherwise it continues.")
+        try:
+            time.sleep(3.0)
+        except KeyboardInterrupt:
+            raise _StopRun() from None
+
+    def _record(self, loaded: _Loaded, task: LiberoTask, trial: int, s: Setting, result: EpisodeResult,
+                error: str | None, frames: str | None, wall_s: float) -> None:
+        q = result.queries
+        success = result.success and error is None
+        rec = {
+            "key": self._key(task, trial, s), "model": self.cfg.model, "checkpoint": loaded.name,
+            "family": loaded.policy.family, "random_weights": loaded.random_weights,
+            "suite": task.suite, "task_id": task.task_id, "task": task.name, "instruction": task.instruction,
+            "trial": trial, "policy": s.policy, "ratio": s.ratio, "ranker": s.ranker, "seed": self.cfg.seed,
+            "estimator": expand(self.cfg.estimator, task.suite) if s.policy != VANILLA else None,
+            "success": success, "steps": result.steps, "max_steps": self.cfg.max_steps, "chunk": loaded.policy.chunk,
+            "error": error, "queries": len(q),
+            "latency_ms": [x.latency_ms for x in q], "flops": [x.flops for x in q],
+            "relative_flops": [x.relative_flops for x in q], "achieved": [x.achieved for x in q],
+            "prefill_tokens": next((x.prefill_tokens for x in q if x.prefill_tokens), None),
+            "timing": result.timing, "device": str(self.device), "dtype": str(self.dtype).removeprefix("torch."),
+            "shard": list(self.cfg.shard), "frames": frames, "wall_s": wall_s,
+            "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+        }
+        append_record(self.path, rec)
+        self.finished += 1
+        self.succeeded += int(success)
+
+    def report(self) -> list[dict[str, Any]]:
+        """Tables of everything recorded in ``out`` (written to results.json/.md when unsharded)."""
+        if self.cfg.shard[1] == 1:
+            rows, text = write_results(self.out)
+            self._say(f"\n{text}\nresults -> {self.out / 'results.md'}, {self.out / 'results.json'}")
+            return rows
+        rows = summarize(read_records(self.out))
+        self._say(f"\n{markdown(rows)}\nshard {self.cfg.shard[0]}/{self.cfg.shard[1]} done; when every shard has "
+                  f"finished, build the tables with: --merge --out {self.out}")
+        return rows
+
+
+def run(cfg: RolloutConfig, loader: Callable[..., Policy] = default_loader) -> list[dict[str, Any]]:
+    """Run (or resume) the rollouts of ``cfg``; returns the table rows of everything in ``cfg.out``."""
+    protocol.set_seed(cfg.seed)
+    return Rollout(cfg, loader).run()
+
+
+def merge(out_dir: str | Path) -> tuple[list[dict[str, Any]], str]:
+    """Merge every shard's JSONL in ``out_dir`` into results.json and results.md."""
+    out_dir = Path(out_dir)
+    if not any(out_dir.glob("episodes*.jsonl")):
+        raise JNDPatchError(f"--merge: no episodes*.jsonl in {out_dir}; run the rollouts with --out {out_dir} first")
+    return write_results(out_dir)

@@ -1,0 +1,198 @@
+"""Budgeted pruning on the tiny OpenVLA-shaped model: exactness against a masked reference, budgets, lifecycle."""
+
+import pytest
+import torch
+
+import jnd_patch
+from jnd_patch import JNDPatchError
+from jnd_patch import selection as sel
+from jnd_patch.hooks import compat
+from jnd_patch.tiny import TinyOpenVLA, moving_object_frames, tiny_llama_config
+
+ATOL = 1e-5
+RATIOS = [0.25, 0.5, 0.75, 0.875]
+
+
+@pytest.fixture(scope="module")
+def eager_vla(vla) -> TinyOpenVLA:
+    """The same weights with eager attention: the reference takes explicit masks."""
+    ref = TinyOpenVLA(config=tiny_llama_config(attn="eager"), seed=0)
+    ref.load_state_dict(vla.state_dict())
+    return ref
+
+
+@pytest.fixture(scope="module")
+def episode() -> list[torch.Tensor]:
+    return moving_object_frames(3, seed=3, speed=10)
+
+
+def masked_reference(model: TinyOpenVLA, ids, pv, pruned: torch.Tensor, prune_layer: int, start: int = 1):
+    """Unpatched forward with a mask that hides the pruned keys from ``prune_layer`` on (prefill + decode)."""
+    decoder = model.language_model.model
+    past = {"len": 0}
+
+    def before_decoder(module, args, kwargs):
+        past["len"] = compat.cache_length(compat.find_cache(kwargs))
+
+    def before_attention(module, args, kwargs, layer):
+        hidden = kwargs.get("hidden_states", args[0] if args else None)
+        n = hidden.shape[1]
+        total = past["len"] + n
+        q_pos = torch.arange(past["len"], total)[:, None]
+        allowed = torch.arange(total)[None, :] <= q_pos
+        if layer >= prune_layer:
+            allowed[:, start + pruned] = False
+        mask = torch.zeros(1, 1, n, total).masked_fill(~allowed, torch.finfo(hidden.dtype).min)
+        kwargs["attention_mask"] = mask
+        return args, kwargs
+
+    hooks = [decoder.register_forward_pre_hook(before_decoder, with_kwargs=True)]
+    hooks += [
+        layer.self_attn.register_forward_pre_hook(
+            lambda m, a, k, i=i: before_attention(m, a, k, i), with_kwargs=True
+        )
+        for i, layer in enumerate(decoder.layers)
+    ]
+    try:
+        return model.predict_action_tokens(ids, pv)
+    finally:
+        for h in hooks:
+            h.remove()
+
+
+def test_ratio_zero_is_the_original_model(vla, ids, frames, vanilla, estimator):
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.0) as handle:
+        for pv, (tok0, log0) in zip(frames, vanilla, strict=True):
+            tok, log = vla.predict_action_tokens(ids, pv)
+            assert torch.equal(tok, tok0) and torch.equal(log, log0)
+            assert handle.last_step.pruned == 0
+
+
+def test_first_step_does_not_prune_and_matches(vla, ids, frames, vanilla, estimator):
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.75) as handle:
+        tok, log = vla.predict_action_tokens(ids, frames[0])
+        assert handle.last_step.pruned == 0 and "no previous step" in handle.last_step.note
+        assert torch.equal(tok, vanilla[0][0])
+        assert torch.allclose(log, vanilla[0][1], atol=ATOL)
+
+
+@pytest.mark.parametrize(
+    ("ratio", "ranker"),
+    [(r, "jnd") for r in RATIOS] + [(0.75, r) for r in ("random", "vla_cache", "fastv", "sparsevlm", "divprune")],
+)
+def test_pruned_model_equals_masked_reference(vla, eager_vla, ids, episode, estimator, ratio, ranker):
+    """Positions, masks and the ragged cache are right in the prefill and in all 6 decode steps."""
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=ratio, ranker=ranker) as handle:
+        vla.predict_action_tokens(ids, episode[0])
+        for pv in episode[1:]:
+            tok, log = vla.predict_action_tokens(ids, pv)
+            step = handle.last_step
+            assert step.pruned == round(ratio * 256)
+            ref_tok, ref_log = masked_reference(eager_vla, ids, pv, step.selected, prune_layer=1)
+            assert torch.equal(tok, ref_tok)
+            assert torch.allclose(log, ref_log, atol=ATOL)
+
+
+def test_pruning_changes_the_output_and_cuts_the_cache(vla, ids, episode, estimator):
+    cache_lengths = []
+    decoder = vla.language_model.model
+    hook = decoder.register_forward_hook(
+        lambda m, a, k, o: cache_lengths.append(
+            [compat.cache_length(compat.output_cache(o), i) for i in range(len(decoder.layers))]
+        ),
+        with_kwargs=True,
+    )
+    try:
+        with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5) as handle:
+            vla.predict_action_tokens(ids, episode[0])
+            cache_lengths.clear()
+            vla.predict_action_tokens(ids, episode[1])
+            kappa = handle.last_step.pruned
+    finally:
+        hook.remove()
+    seq = ids.shape[1] + 1 + 256
+    assert kappa == 128
+    first = cache_lengths[0]
+    assert first[0] == seq and first[1:] == [seq - kappa] * (len(first) - 1)
+    last = cache_lengths[-1]
+    assert last[0] == seq + 6 and last[1] == seq - kappa + 6
+
+
+def test_exact_budget_candidates_first_then_by_score(vla, ids, episode, estimator):
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.875, k_stable=60) as handle:
+        vla.predict_action_tokens(ids, episode[0])
+        vla.predict_action_tokens(ids, episode[1])
+        step = handle.last_step
+    pruned, scores = step.selected, step.scores
+    kappa = round(0.875 * 256)
+    assert pruned.numel() == kappa == torch.unique(pruned).numel()
+    assert bool(((pruned >= 0) & (pruned < 256)).all())  # visual indices only
+    n_cand = step.candidates
+    assert 0 < n_cand < kappa and step.fallback == kappa - n_cand
+    head, tail = pruned[:n_cand], pruned[n_cand:]
+    assert not torch.isin(head, step.protected).any()
+    rest = torch.ones(256, dtype=torch.bool)
+    rest[pruned] = False
+    assert scores[tail].min() >= scores[rest].max()  # the fill takes the best-scoring others
+
+
+def test_prune_first_step_option(vla, ids, frames, estimator):
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5, prune_first_step=True) as handle:
+        vla.predict_action_tokens(ids, frames[0])
+        step = handle.last_step
+        assert step.pruned == 128
+        top = sel.top_indices(step.scores, 128)
+        assert torch.equal(torch.sort(step.selected).values, torch.sort(top).values)
+
+
+def test_action_attention_is_recorded_from_the_decode_steps(vla, ids, episode, estimator):
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5) as handle:
+        vla.predict_action_tokens(ids, episode[0])
+        st = handle.state
+        assert st.action_count == 7 * 1  # prefill's last query + 6 decode queries, at the 1 layer before the cut
+        vla.predict_action_tokens(ids, episode[1])
+        attn = st.prev_action_attention
+        assert attn.shape == (256,) and bool((attn >= 0).all()) and 0 < float(attn.sum()) <= 1 + 1e-5
+
+
+def test_reset_and_remove(vla, ids, episode, vanilla, estimator, frames):
+    handle = jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5)
+    vla.predict_action_tokens(ids, episode[0])
+    vla.predict_action_tokens(ids, episode[1])
+    assert handle.last_step.pruned == 128
+    handle.reset()
+    tok, log = vla.predict_action_tokens(ids, frames[0])
+    assert handle.last_step.pruned == 0
+    assert torch.allclose(log, vanilla[0][1], atol=ATOL)
+    handle.remove()
+    tok, log = vla.predict_action_tokens(ids, frames[0])
+    assert torch.equal(log, vanilla[0][1])
+
+
+def test_generate_under_pruning(vla, ids, episode, estimator):
+    """transformers' own generate runs the decode steps on the ragged cache."""
+    lm = vla.language_model
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5) as handle:
+        vla.predict_action_tokens(ids, episode[0])
+        expected, _ = vla.predict_action_tokens(ids, episode[1])
+        pruned = handle.last_step.selected
+        handle.reset()
+        vla.predict_action_tokens(ids, episode[0])
+        full = torch.cat([ids, torch.full_like(ids[:, :1], 29871)], dim=1)
+        with torch.no_grad():
+            embeds = vla.embed(full, episode[1])
+        handle.set_frame(handle.layout.frames(episode[1]))
+        out = lm.generate(inputs_embeds=embeds, attention_mask=torch.ones(embeds.shape[:2], dtype=torch.long),
+                          max_new_tokens=7, min_new_tokens=7, do_sample=False, pad_token_id=0)
+        assert torch.equal(handle.last_step.selected, pruned)
+    assert torch.equal(out[0, -7:], expected)
+
+
+def test_bad_ratio_and_estimator(vla, estimator):
+    with pytest.raises(JNDPatchError, match="ratio"):
+        jnd_patch.apply(vla, estimator, policy="budgeted", ratio=1.0)
+    from jnd_patch import EstimatorConfig, JNDEstimator
+
+    wrong = JNDEstimator(EstimatorConfig(dim=32, reduction=8))
+    with pytest.raises(JNDPatchError, match="hidden size"):
+        jnd_patch.apply(vla, wrong, policy="budgeted", ratio=0.5)
