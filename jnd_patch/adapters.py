@@ -62,7 +62,8 @@ REMOTE_CODE_BREAKS = Version("4.50.0")
 _DTYPES = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16, "fp16": torch.float16, "float16": torch.float16,
            "fp32": torch.float32, "float32": torch.float32}
 
-Predictor = Callable[[list[np.ndarray], str, np.ndarray | None], np.ndarray]
+InputsFn = Callable[[list[np.ndarray], str, np.ndarray | None], dict[str, Any]]
+Predictor = Callable[[dict[str, Any]], np.ndarray]
 
 
 @dataclass
@@ -86,6 +87,7 @@ class Policy:
     unnorm_key: str | None
     device: torch.device
     dtype: torch.dtype
+    inputs_fn: InputsFn = field(repr=False)
     predictor: Predictor = field(repr=False)
     prompt_ids: Callable[[str], list[int]] = field(repr=False)
 
@@ -93,13 +95,19 @@ class Policy:
         """``images``: uint8 (224, 224, 3) frames after the LIBERO preprocessing, primary first.
 
         ``proprio``: the raw 8-dim state (eef pos, axis-angle, gripper qpos) for OFT, normalised
-        here with the checkpoint's statistics; ignored by OpenVLA.
+        here with the checkpoint's statistics (the tiny OFT takes it as given); ignored by OpenVLA.
         """
+        out = np.asarray(self.predictor(self.model_inputs(images, instruction, proprio)), dtype=np.float64)
+        return out.reshape(self.chunk, ACTION_DIM)
+
+    def model_inputs(self, images: list[np.ndarray], instruction: str,
+                     proprio: np.ndarray | None = None) -> dict[str, Any]:
+        """The tensors ``predict`` feeds the model: ``input_ids``, ``pixel_values`` (views concatenated on
+        channels), ``attention_mask`` (real checkpoints) and, for OFT, ``proprio`` (1, 8) normalised."""
         self._check(images, instruction, proprio)
         if self.uses_proprio:
             proprio = np.asarray(proprio, dtype=np.float64)
-        out = np.asarray(self.predictor(list(images), instruction, proprio), dtype=np.float64)
-        return out.reshape(self.chunk, ACTION_DIM)
+        return self.inputs_fn(list(images), instruction, proprio)
 
     def prefill_tokens(self, instruction: str) -> int:
         """Decoder tokens of one prefill for ``instruction`` (FLOPs accounting)."""
@@ -272,18 +280,21 @@ def _tiny_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
     model = (TinyOFT if family == "oft" else TinyOpenVLA)(seed=seed).to(device=device, dtype=dtype)
     layout = resolve_model(model, None).layout
 
-    def predictor(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> np.ndarray:
-        ids = torch.tensor([toy_prompt_ids(instruction)], device=device)
+    def inputs_fn(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> dict[str, Any]:
         rgb = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
-        pv = frames_to_pixel_values(rgb).to(device=device, dtype=dtype)
+        out = {"input_ids": torch.tensor([toy_prompt_ids(instruction)], device=device),
+               "pixel_values": frames_to_pixel_values(rgb).to(device=device, dtype=dtype)}
         if family == "oft":  # no dataset statistics: the random model takes proprio as given
-            return model.predict_action(ids, pv, torch.as_tensor(proprio, dtype=dtype, device=device))
-        return model.predict_action(ids, pv)[None]
+            out["proprio"] = torch.as_tensor(proprio, dtype=dtype, device=device)[None]
+        return out
+
+    def predictor(inputs: dict[str, Any]) -> np.ndarray:
+        return model.predict_action(**inputs)
 
     oft = family == "oft"
     return Policy(name=name, family=family, model=model, layout=layout, views=layout.views,
                   chunk=layout.action_slots // ACTION_DIM if oft else 1, uses_proprio=oft, unnorm_key=None,
-                  device=device, dtype=dtype, predictor=predictor, prompt_ids=toy_prompt_ids)
+                  device=device, dtype=dtype, inputs_fn=inputs_fn, predictor=predictor, prompt_ids=toy_prompt_ids)
 
 
 def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtype, key: str | None) -> Policy:
@@ -292,12 +303,11 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
             f"OpenVLA's hub code (trust_remote_code) breaks on transformers >= {REMOTE_CODE_BREAKS} (NOTES section 1); "
             f"this is {compat.VERSION}: install transformers==4.40.1 (OFT: its 4.40.1 fork, {OFT_INSTALL})"
         )
+    oft = family == "oft"
+    heads = _import_oft_code() if oft else {}
     from PIL import Image
     from transformers import AutoModelForVision2Seq, AutoProcessor
 
-    oft = family == "oft"
-    if oft:
-        heads = _import_oft_code()
     processor = AutoProcessor.from_pretrained(name, trust_remote_code=True)
     vla = AutoModelForVision2Seq.from_pretrained(name, torch_dtype=dtype, low_cpu_mem_usage=True,
                                                  trust_remote_code=True)
@@ -311,7 +321,7 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
         action_head = heads["L1RegressionActionHead"](input_dim=llm_dim, hidden_dim=llm_dim,
                                                       action_dim=heads["ACTION_DIM"])
         proprio_projector = heads["ProprioProjector"](llm_dim=llm_dim, proprio_dim=heads["PROPRIO_DIM"])
-        for module, part in ((action_head, "action_head"), (proprio_projector, "proprio_projector")):
+        for module, part in zip((action_head, proprio_projector), OFT_COMPONENTS, strict=True):
             module.load_state_dict(load_component_state(_component_file(name, part)))
             module.to(device=device, dtype=dtype).eval()
         setattr(vla, LAYOUT_ATTR, oft_layout(views=2, proprio=True,
@@ -321,18 +331,22 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
     unnorm = resolve_unnorm_key(vla.norm_stats, key)
     layout = resolve_model(vla, None).layout
 
-    def inputs_for(text: str, image: np.ndarray) -> Any:
-        return processor(text, Image.fromarray(image).convert("RGB")).to(device, dtype=dtype)
+    def inputs_fn(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> dict[str, Any]:
+        text = prompt(instruction)
+        views = [processor(text, Image.fromarray(img).convert("RGB")).to(device, dtype=dtype) for img in images]
+        inputs = dict(views[0])
+        inputs["pixel_values"] = torch.cat([v["pixel_values"] for v in views], dim=1)  # OFT: primary, wrist
+        if oft:
+            state = normalize_proprio(proprio, vla.norm_stats[unnorm]["proprio"])
+            inputs["proprio"] = torch.as_tensor(state, dtype=torch.float32, device=device)[None]
+        return inputs
 
     @torch.no_grad()
-    def predictor(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> np.ndarray:
-        text = prompt(instruction)
-        inputs = inputs_for(text, images[0])
+    def predictor(inputs: dict[str, Any]) -> np.ndarray:
         if not oft:
-            return vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False)[None]
-        wrist = [inputs_for(text, img)["pixel_values"] for img in images[1:]]
-        inputs["pixel_values"] = torch.cat([inputs["pixel_values"], *wrist], dim=1)
-        state = normalize_proprio(proprio, vla.norm_stats[unnorm]["proprio"])
+            return vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False)
+        inputs = dict(inputs)
+        state = inputs.pop("proprio")[0].float().cpu().numpy()  # OFT's own code takes the numpy state
         actions, _ = vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False, proprio=state,
                                         proprio_projector=proprio_projector, action_head=action_head)
         return actions
@@ -343,7 +357,7 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
 
     return Policy(name=name, family=family, model=vla, layout=layout, views=layout.views,
                   chunk=layout.action_slots // ACTION_DIM if oft else 1, uses_proprio=oft, unnorm_key=unnorm,
-                  device=device, dtype=dtype, predictor=predictor, prompt_ids=ids)
+                  device=device, dtype=dtype, inputs_fn=inputs_fn, predictor=predictor, prompt_ids=ids)
 
 
 def _import_oft_code() -> dict[str, Any]:

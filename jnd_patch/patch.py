@@ -221,11 +221,19 @@ class PatchHandle:
             self._patches.append(replace_forward(layer.self_attn, attention_forward(layer.self_attn, idx)))
         self._hooks.append(self.decoder.register_forward_pre_hook(self._before_decoder, with_kwargs=True))
         self._hooks.append(self.decoder.register_forward_hook(self._after_decoder, with_kwargs=True))
-        if self.model is not self.decoder:
+        backbone = getattr(self.model, "vision_backbone", None)
+        if isinstance(backbone, nn.Module):  # OpenVLA / OFT: sees pixel_values whatever the entry point
+            self._hooks.append(backbone.register_forward_pre_hook(self._before_backbone, with_kwargs=True))
+        elif self.model is not self.decoder:
             self._model_signature = inspect.signature(self.model.forward)
             self._hooks.append(self.model.register_forward_pre_hook(self._before_model, with_kwargs=True))
 
     # ---- hooks ------------------------------------------------------------------------
+    def _before_backbone(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
+        pv = args[0] if args else kwargs.get("pixel_values")
+        if isinstance(pv, torch.Tensor):
+            self._pixel_values = pv
+
     def _before_model(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
         pv = kwargs.get("pixel_values")
         if pv is None and args:

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from packaging.version import Version
 from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM
 
@@ -180,18 +179,6 @@ PROPRIO_DIM = 8  # eef position (3) + axis-angle (3) + gripper qpos (2)
 ACTION_SLOTS = NUM_ACTIONS_CHUNK * ACTION_DIM
 EMPTY_TOKEN = 29871  # appended after "Out:" by predict_action, as at training time
 STOP_INDEX = 2  # </s>, appended after the action slots (seen at training time)
-_ADDITIVE_4D_MASKS = compat.VERSION >= Version("4.41.0")  # transformers PR #30348
-
-
-def full_attention_mask(embeds: torch.Tensor) -> torch.Tensor:
-    """A 4D mask that lets every position attend to every other one (bidirectional attention).
-
-    Stock transformers builds a causal mask unless given a 4D one; 4.40 reads a 4D mask as
-    1 = attend, 4.41 and later take it additive (0 = attend) and pass it on as is.
-    """
-    b, n = embeds.shape[:2]
-    fill = torch.zeros if _ADDITIVE_4D_MASKS else torch.ones
-    return fill(b, 1, n, n, dtype=embeds.dtype, device=embeds.device)
 
 
 class TinyProprioProjector(nn.Module):
@@ -305,7 +292,7 @@ class TinyOFT(nn.Module):
         if not torch.all(input_ids[:, -1] == EMPTY_TOKEN):
             input_ids = torch.cat([input_ids, torch.full_like(input_ids[:, :1], EMPTY_TOKEN)], dim=1)
         embeds = self.embed(input_ids, pixel_values, proprio)
-        out = self.language_model.model(inputs_embeds=embeds, attention_mask=full_attention_mask(embeds),
+        out = self.language_model.model(inputs_embeds=embeds, attention_mask=compat.full_attention_mask(embeds),
                                         use_cache=False)
         hidden = out.last_hidden_state
         lo = self.num_patches + input_ids.shape[1] - 1  # NUM_PATCHES + NUM_PROMPT_TOKENS

@@ -126,6 +126,12 @@ def _upsample(a: np.ndarray, factor: int) -> np.ndarray:
     return np.repeat(np.repeat(a, factor, axis=0), factor, axis=1)
 
 
+def _check_scale(scale: int) -> int:
+    if not isinstance(scale, int) or scale < 1:
+        raise JNDPatchError(f"scale must be a positive int (pixels per frame pixel), got {scale!r}")
+    return scale
+
+
 def _view_arrays(frames: torch.Tensor, scale: int) -> list[np.ndarray]:
     rgb = (frames.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
     return [_upsample(v, scale) for v in rgb]
@@ -165,7 +171,7 @@ def overlay_image(frames: torch.Tensor, grid: Sequence[int] = (16, 16), *,
                   protected: torch.Tensor | Sequence[int] | None = None,
                   guard: torch.Tensor | Sequence[int] | None = None, scale: int = 1) -> Image.Image:
     """The frame(s) with this step's token sets marked (see module docstring for the marks)."""
-    grid = _check_grid(grid)
+    grid, scale = _check_grid(grid), _check_scale(scale)
     frames = _check_frames(frames, grid)
     n = frames.shape[0] * grid[0] * grid[1]
     views = _view_arrays(frames, scale)
@@ -194,7 +200,7 @@ def heatmap_image(scores: torch.Tensor, grid: Sequence[int] = (16, 16), views: i
     ``frame_alpha`` > 0 lets the frame show through (then pixel colour is no longer a pure
     function of the score).
     """
-    grid = _check_grid(grid)
+    grid, scale = _check_grid(grid), _check_scale(scale)
     if frames is not None:
         frames = _check_frames(frames, grid)
         views, image_size = frames.shape[0], frames.shape[-1]
@@ -239,33 +245,34 @@ def _wrap(text: str, width: int, draw: ImageDraw.ImageDraw, font) -> list[str]:
     return lines
 
 
-def _header(title: str, width: int, legend: bool, selected_label: str) -> Image.Image:
+def _header(title: str, width: int, *, marks: bool, colorbar: bool, selected_label: str = "reused") -> Image.Image:
+    """Title lines, then (``marks``) the mark colours, then (``colorbar``) the heatmap scale."""
     font = _font()
     probe = ImageDraw.Draw(Image.new("RGB", (1, 1)))
     line_h = int(font.getbbox("Ag")[3]) + 4
     lines = _wrap(title, width - 8, probe, font) if title else []
-    rows = len(lines) + (2 if legend else 0)
+    rows = len(lines) + int(marks) + int(colorbar)
     out = Image.new("RGB", (width, max(rows * line_h + 6, 1)), BACKGROUND)
     draw = ImageDraw.Draw(out)
     y = 3
     for line in lines:
         draw.text((4, y), line, fill=TEXT, font=font)
         y += line_h
-    if not legend:
-        return out
-    x = 4
-    for color, label in ((SELECTED, selected_label), (PROTECTED, "protected"), (GUARD, "guard"),
-                         (BOX, f"{selected_label} (on heatmap)")):
-        draw.rectangle((x, y + 1, x + line_h - 4, y + line_h - 3), fill=color)
-        x += line_h
-        draw.text((x, y), label, fill=TEXT, font=font)
-        x += int(draw.textlength(label, font=font)) + 10
-    y += line_h
-    draw.text((4, y), "heatmap: sensitive", fill=TEXT, font=font)
-    x0 = 8 + int(draw.textlength("heatmap: sensitive", font=font))
-    bar = colorize(np.linspace(0, 1, 80))[None].repeat(line_h - 4, axis=0)
-    out.paste(Image.fromarray(bar), (x0, y + 1))
-    draw.text((x0 + 86, y), "tolerant", fill=TEXT, font=font)
+    if marks:
+        x = 4
+        for color, label in ((SELECTED, selected_label), (PROTECTED, "protected"), (GUARD, "guard"),
+                             (BOX, f"{selected_label} (on heatmap)")):
+            draw.rectangle((x, y + 1, x + line_h - 4, y + line_h - 3), fill=color)
+            x += line_h
+            draw.text((x, y), label, fill=TEXT, font=font)
+            x += int(draw.textlength(label, font=font)) + 10
+        y += line_h
+    if colorbar:
+        draw.text((4, y), "heatmap: sensitive", fill=TEXT, font=font)
+        x0 = 8 + int(draw.textlength("heatmap: sensitive", font=font))
+        bar = colorize(np.linspace(0, 1, 80))[None].repeat(line_h - 4, axis=0)
+        out.paste(Image.fromarray(bar), (x0, y + 1))
+        draw.text((x0 + 86, y), "tolerant", fill=TEXT, font=font)
     return out
 
 
@@ -295,12 +302,14 @@ def step_image(frames: torch.Tensor, scores: torch.Tensor | None = None, grid: S
     if scores is not None:
         panels.append(heatmap_image(scores, grid, frames=frames, boxed=selected, value_range=value_range,
                                     scale=scale))
-    header = _header(title, over.width, legend, selected_label)
+    header = _header(title, over.width, marks=legend, colorbar=legend and scores is not None,
+                     selected_label=selected_label)
     return _stack([header, _stack(panels, GAP)], 0)
 
 
-def tile(images: Sequence[Image.Image], columns: int = 4, title: str = "") -> Image.Image:
-    """Images in a grid (``columns`` wide, GAP apart) under a title: the heatmap sheet layout."""
+def tile(images: Sequence[Image.Image], columns: int = 4, title: str = "", colorbar: bool = True) -> Image.Image:
+    """Images in a grid (``columns`` wide, GAP apart, bottom-aligned) under a title and the heatmap
+    colour scale: the heatmap sheet layout."""
     if not images:
         raise JNDPatchError("tile: no images to lay out")
     columns = max(1, min(columns, len(images)))
@@ -308,10 +317,10 @@ def tile(images: Sequence[Image.Image], columns: int = 4, title: str = "") -> Im
     rows = math.ceil(len(images) / columns)
     body = Image.new("RGB", (columns * w + (columns - 1) * GAP, rows * h + (rows - 1) * GAP), BACKGROUND)
     for k, im in enumerate(images):
-        body.paste(im, ((k % columns) * (w + GAP), (k // columns) * (h + GAP)))
-    if not title:
+        body.paste(im, ((k % columns) * (w + GAP), (k // columns) * (h + GAP) + h - im.height))
+    if not (title or colorbar):
         return body
-    return _stack([_header(title, body.width, False, ""), body], GAP)
+    return _stack([_header(title, body.width, marks=False, colorbar=colorbar), body], GAP)
 
 
 # ---- scores from plain tensors ----------------------------------------------------------------
@@ -357,9 +366,10 @@ def render_step(handle: PatchHandle, pixel_values: torch.Tensor | None = None, *
     """Picture of the last patched step: frame(s) with the compressed / protected / guard tokens
     marked, and the heatmap of the scores that ranked them.
 
-    A step without a plan (first step of an episode, ratio 0) has no scores; then the heatmap
-    shows the estimator's JND scores for the frame when they can be computed (an estimator and
-    an OpenVLA-style model), else it is left out.
+    Frames come from ``handle.last_frames``; at ratio 0 the patch reads none, so pass the step's
+    ``pixel_values``. A step without a plan (first step of an episode, ratio 0) has no scores;
+    then the heatmap shows the estimator's JND scores for the frame when they can be computed
+    (an estimator and an OpenVLA-style model), else it is left out.
     """
     step = handle.last_step
     if step is None:

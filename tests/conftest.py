@@ -5,6 +5,15 @@ from jnd_patch import EstimatorConfig, JNDEstimator
 from jnd_patch.tiny import TinyOpenVLA, prompt_ids, random_pixel_values
 
 
+@pytest.fixture(scope="session", autouse=True)
+def one_thread():
+    """Tiny models: one thread is faster than two fighting over a small CPU."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 @pytest.fixture(scope="session")
 def vla() -> TinyOpenVLA:
     return TinyOpenVLA(seed=0)

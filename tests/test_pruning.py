@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+from reference import hide_keys
 
 import jnd_patch
 from jnd_patch import JNDPatchError
@@ -26,38 +27,9 @@ def episode() -> list[torch.Tensor]:
     return moving_object_frames(3, seed=3, speed=10)
 
 
-def masked_reference(model: TinyOpenVLA, ids, pv, pruned: torch.Tensor, prune_layer: int, start: int = 1):
-    """Unpatched forward with a mask that hides the pruned keys from ``prune_layer`` on (prefill + decode)."""
-    decoder = model.language_model.model
-    past = {"len": 0}
-
-    def before_decoder(module, args, kwargs):
-        past["len"] = compat.cache_length(compat.find_cache(kwargs))
-
-    def before_attention(module, args, kwargs, layer):
-        hidden = kwargs.get("hidden_states", args[0] if args else None)
-        n = hidden.shape[1]
-        total = past["len"] + n
-        q_pos = torch.arange(past["len"], total)[:, None]
-        allowed = torch.arange(total)[None, :] <= q_pos
-        if layer >= prune_layer:
-            allowed[:, start + pruned] = False
-        mask = torch.zeros(1, 1, n, total).masked_fill(~allowed, torch.finfo(hidden.dtype).min)
-        kwargs["attention_mask"] = mask
-        return args, kwargs
-
-    hooks = [decoder.register_forward_pre_hook(before_decoder, with_kwargs=True)]
-    hooks += [
-        layer.self_attn.register_forward_pre_hook(
-            lambda m, a, k, i=i: before_attention(m, a, k, i), with_kwargs=True
-        )
-        for i, layer in enumerate(decoder.layers)
-    ]
-    try:
+def masked_reference(model: TinyOpenVLA, ids, pv, pruned: torch.Tensor, prune_layer: int):
+    with hide_keys(model.language_model.model, pruned, prune_layer, start=1, causal=True):
         return model.predict_action_tokens(ids, pv)
-    finally:
-        for h in hooks:
-            h.remove()
 
 
 def test_ratio_zero_is_the_original_model(vla, ids, frames, vanilla, estimator):
@@ -196,3 +168,18 @@ def test_bad_ratio_and_estimator(vla, estimator):
     wrong = JNDEstimator(EstimatorConfig(dim=32, reduction=8))
     with pytest.raises(JNDPatchError, match="hidden size"):
         jnd_patch.apply(vla, wrong, policy="budgeted", ratio=0.5)
+
+
+@pytest.mark.parametrize("policy", ["strict_guarded", "budgeted"])
+def test_attention_rankers_read_the_recorded_rows(vla, ids, episode, estimator, policy):
+    """FastV / SparseVLM rank by the previous prefill's layer K-1 rows, recorded from q and k."""
+    with jnd_patch.apply(vla, estimator, policy=policy, ratio=0.5, ranker="fastv") as handle:
+        vla.predict_action_tokens(ids, episode[0])
+        rows = handle.state.prev_rank_rows
+        last, text = rows["last_row"], rows["text_rows"]
+        assert last.shape == (256,) and text.shape == (ids.shape[1], 256)  # prompt rows after BOS (+29871)
+        assert float(last.sum()) < 1.0 and bool((last >= 0).all())
+        vla.predict_action_tokens(ids, episode[1])
+        step = handle.last_step
+        assert "fastv" not in step.note
+        assert torch.equal(step.scores, -last.float())

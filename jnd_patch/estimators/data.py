@@ -247,30 +247,20 @@ def _instruction_from(h5file, path: Path) -> str:
     return " ".join(words)
 
 
-def libero_frame(image: np.ndarray, size: int = FRAME_SIZE) -> np.ndarray:
-    """A LIBERO camera image (H, W, 3) uint8 -> the frame the policy sees (rotated 180 deg, ``size`` px).
-
-    LIBERO renders upside down; the OpenVLA / OFT pipelines rotate by 180 degrees and resize
-    with Lanczos (NOTES section 3).
-    """
-    from PIL import Image
-
-    img = np.ascontiguousarray(np.asarray(image, dtype=np.uint8)[::-1, ::-1])
-    if img.shape[:2] != (size, size):
-        img = np.asarray(Image.fromarray(img).resize((size, size), Image.Resampling.LANCZOS))
-    return img
-
-
 def read_libero_hdf5(path: str | os.PathLike, *, views: int = 1, instruction: str | None = None,
-                     every: int = 1, episode_offset: int = 0) -> Iterator[ObservationSample]:
+                     every: int = 1, episode_offset: int = 0, crop: bool = True) -> Iterator[ObservationSample]:
     """Observations of a LIBERO demonstration file (``data/demo_i/obs/...``), demo by demo.
 
     Views: ``agentview_rgb`` (primary) and, for ``views=2``, ``eye_in_hand_rgb`` (wrist).
     Proprio: ``ee_states`` (eef position + axis-angle; or ``ee_pos`` + ``ee_ori``) followed by
     ``gripper_states`` (8 values, OFT's proprio), when present. The instruction comes from the
     file's ``problem_info`` attribute, else from its name. ``every`` keeps every k-th step;
-    episode ids are ``episode_offset + demo index``.
+    episode ids are ``episode_offset + demo index``. Images go through the rollouts' own
+    preprocessing (``jnd_patch.libero.preprocess_image``: rotate 180, JPEG, Lanczos to 224,
+    ``crop``: the 90 % center crop), so demo frames and collected frames look alike.
     """
+    from ..libero.protocol import preprocess_image
+
     try:
         import h5py
     except ImportError as exc:
@@ -291,7 +281,7 @@ def read_libero_hdf5(path: str | os.PathLike, *, views: int = 1, instruction: st
             cams = [obs[v] for v in LIBERO_VIEWS[:views]]
             proprio = _libero_proprio(obs)
             for t in range(0, cams[0].shape[0], every):
-                frames = np.stack([libero_frame(c[t]) for c in cams])
+                frames = np.stack([preprocess_image(np.asarray(c[t]), crop=crop) for c in cams])
                 prop = None if proprio is None else proprio[t]
                 yield ObservationSample(frames, text, prop, episode_offset + int(name.split("_")[1]), t)
 
@@ -309,14 +299,15 @@ def _libero_proprio(obs) -> np.ndarray | None:
 
 
 def convert_libero_hdf5(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *, views: int = 1,
-                        every: int = 1, shard_size: int = 256) -> list[Path]:
+                        every: int = 1, crop: bool = True, shard_size: int = 256) -> list[Path]:
     """LIBERO demonstration files -> observation shards (episode ids unique across files)."""
-    desc = {"source": "libero-hdf5", "files": [Path(p).name for p in paths], "views": views, "every": every}
+    desc = {"source": "libero-hdf5", "files": [Path(p).name for p in paths], "views": views, "every": every,
+            "crop": crop}
     offset = 0
     with ShardWriter(out_dir, shard_size=shard_size, description=desc) as writer:
         for p in paths:
             top = -1
-            for s in read_libero_hdf5(p, views=views, every=every, episode_offset=offset):
+            for s in read_libero_hdf5(p, views=views, every=every, episode_offset=offset, crop=crop):
                 writer.add(s.frames, s.instruction, s.proprio, episode=s.episode, step=s.step)
                 top = max(top, s.episode)
             offset = top + 1 if top >= offset else offset
@@ -331,7 +322,6 @@ __all__ = [
     "convert_libero_hdf5",
     "describe_shards",
     "episodes",
-    "libero_frame",
     "list_shards",
     "read_libero_hdf5",
     "read_shard",

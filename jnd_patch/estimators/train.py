@@ -16,7 +16,6 @@ import json
 import os
 import sys
 import time
-import zlib
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -26,8 +25,10 @@ import torch
 from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import nn
+from transformers import LlamaConfig
 
 from ..errors import JNDPatchError
+from ..layout import resolve_model
 from .data import ObservationSample, ShardDataset, describe_shards
 from .io import load_estimator, save_estimator
 from .model import EstimatorConfig, JNDEstimator
@@ -74,39 +75,61 @@ class Target:
 
 
 # ---- targets ------------------------------------------------------------------------------
-def tiny_prompt_ids(instruction: str) -> torch.Tensor:
-    """OpenVLA's prompt for the tiny models, words hashed to ids below the action range (no tokenizer)."""
-    words = f"In: What action should the robot take to {instruction.lower()}?\nOut:".split()
-    ids = [1] + [3 + zlib.crc32(w.encode()) % 31000 for w in words]
-    return torch.tensor([ids], dtype=torch.long)
+def tiny_target(name: str = "tiny", seed: int = 0, config: LlamaConfig | None = None) -> Target:
+    """A tiny random stand-in of ``jnd_patch.tiny`` (``tiny`` / ``tiny-oft``; ``config``: its LlamaConfig).
 
-
-def tiny_target(name: str = "tiny", seed: int = 0) -> Target:
-    """The tiny random OpenVLA-shaped model of ``jnd_patch.tiny`` (``tiny``)."""
+    Inputs are built as the adapters' tiny policies build them: toy prompt ids, OpenVLA's
+    pixel normalisation, proprio as stored (the random model has no dataset statistics).
+    """
     from .. import tiny
+    from ..adapters import TINY, toy_prompt_ids
 
-    if name != "tiny":
-        raise JNDPatchError(f"unknown tiny model {name!r}")
-    vla = tiny.TinyOpenVLA(seed=seed)
+    if name not in TINY:
+        raise JNDPatchError(f"unknown tiny model {name!r}; use one of {sorted(TINY)}")
+    vla = (tiny.TinyOFT if TINY[name] == "oft" else tiny.TinyOpenVLA)(config=config, seed=seed)
+    layout = resolve_model(vla, None).layout
 
     def inputs(sample: ObservationSample) -> PolicyInputs:
-        return PolicyInputs(tiny_prompt_ids(sample.instruction), tiny.frames_to_pixel_values(sample.frames_tensor()))
+        ids = torch.tensor([toy_prompt_ids(sample.instruction)])
+        pv = tiny.frames_to_pixel_values(sample.frames_tensor())
+        prop = None
+        if is_continuous(vla):
+            if sample.proprio is None:
+                raise JNDPatchError(f"{name} reads proprio, the observation has none (step {sample.step})")
+            prop = torch.as_tensor(sample.proprio, dtype=torch.float32)[None]
+        return PolicyInputs(ids, pv, prop)
 
-    return Target(vla, inputs, name, "openvla", 1, vla.config.hidden_size)
+    return Target(vla, inputs, name, layout.backbone, layout.views, vla.config.hidden_size, layout.grid)
 
 
-def load_target(name: str, seed: int = 0) -> Target:
-    """A policy by name: ``tiny`` here; hub ids and ``tiny-oft`` through ``jnd_patch.adapters``."""
-    if name == "tiny":
+def load_target(name: str, seed: int = 0, device: str | torch.device = "cpu") -> Target:
+    """``tiny`` / ``tiny-oft`` here; a real checkpoint through ``jnd_patch.adapters.load_policy``.
+
+    A real checkpoint needs the policy to expose ``model_inputs(images, instruction, proprio)``
+    (processor + proprio normalisation, as tensors) and, for OFT, a ``training_model`` with
+    ``.projector`` and a differentiable ``action_chunk``.
+    """
+    from ..adapters import TINY, load_policy
+
+    if name in TINY:
         return tiny_target(name, seed)
-    try:
-        from ..adapters import load_policy  # written alongside (issue 6)
-    except ImportError as exc:
-        raise JNDPatchError(f"policy {name!r} needs jnd_patch.adapters, which is not available ({exc})") from exc
-    policy = load_policy(name)
-    return Target(policy.model, policy.training_inputs, name, policy.backbone, policy.views,
-                  policy.model.config.hidden_size if hasattr(policy.model.config, "hidden_size")
-                  else policy.hidden_size)
+    policy = load_policy(name, device=device)
+    model_inputs = getattr(policy, "model_inputs", None)
+    model = getattr(policy, "training_model", None) or policy.model
+    if model_inputs is None or (policy.family == "oft" and not is_continuous(model)):
+        raise JNDPatchError(
+            f"{name}: this jnd_patch.adapters Policy does not expose model_inputs(images, instruction, proprio)"
+            + (" and a training_model with a differentiable action_chunk" if policy.family == "oft" else "")
+            + "; estimator training on real checkpoints needs them"
+        )
+
+    def inputs(sample: ObservationSample) -> PolicyInputs:
+        x = model_inputs(list(sample.frames), sample.instruction, sample.proprio)
+        return PolicyInputs(x["input_ids"], x["pixel_values"], x.get("proprio"))
+
+    lay = policy.layout
+    return Target(model, inputs, name, lay.backbone, lay.views, resolve_model(policy.model, None).decoder.config
+                  .hidden_size, lay.grid)
 
 
 def prepare_vla(vla: nn.Module, device: torch.device) -> nn.Module:
@@ -309,7 +332,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     acc = _accelerator(cpu=args.cpu or not torch.cuda.is_available())
-    target = load_target(args.policy, seed=args.seed)
+    target = load_target(args.policy, seed=args.seed, device=acc.device)
     start, optim_state = 0, None
     if args.resume:
         estimator = load_estimator(args.resume)
@@ -351,4 +374,4 @@ if __name__ == "__main__":  # pragma: no cover
 
 
 __all__ = ["Target", "TrainConfig", "load_optimizer", "load_target", "main", "save_checkpoint", "save_optimizer",
-           "tiny_prompt_ids", "tiny_target", "train"]
+           "tiny_target", "train"]

@@ -24,6 +24,7 @@ VERSION = Version(transformers.__version__)
 LAYER_RETURNS_TUPLE = VERSION < Version("4.54.0")
 CACHE_KWARGS = ("cache", "past_key_values", "past_key_value")
 CACHE_KWARG = "cache" if VERSION >= Version("5.24.0") else "past_key_values"
+ADDITIVE_4D_MASKS = VERSION >= Version("4.41.0")  # transformers PR #30348
 
 __all__ = [
     "apply_rotary_pos_emb",
@@ -35,6 +36,7 @@ __all__ = [
     "rotary_cos_sin",
     "output_cache",
     "CACHE_KWARG",
+    "full_attention_mask",
 ]
 
 
@@ -93,3 +95,14 @@ def rotary_cos_sin(decoder: nn.Module, like: torch.Tensor, position_ids: torch.T
 def output_cache(output: Any) -> Any:
     """The cache returned by a causal-LM forward."""
     return getattr(output, "cache", None) if CACHE_KWARG == "cache" else output.past_key_values
+
+
+def full_attention_mask(embeds: torch.Tensor) -> torch.Tensor:
+    """A 4D mask that lets every position attend to every other one (bidirectional attention).
+
+    Stock transformers builds a causal mask unless given a 4D one; 4.40 reads a 4D mask as
+    1 = attend, 4.41 and later take it additive (0 = attend) and pass it on as is.
+    """
+    b, n = embeds.shape[:2]
+    fill = torch.zeros if ADDITIVE_4D_MASKS else torch.ones
+    return fill(b, 1, n, n, dtype=embeds.dtype, device=embeds.device)

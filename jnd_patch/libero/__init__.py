@@ -6,7 +6,7 @@ when a task's environment is first needed.
 
 from .env import LiberoTask, load_tasks
 from .protocol import SUITES, postprocess_gripper, preprocess_image, suite_spec
-from .run import EpisodeResult, Observation, RolloutConfig, Setting, merge, run, run_episode
+from .run import EpisodeResult, Observation, RolloutConfig, Setting, merge_results, run_episode, run_rollouts
 
 __all__ = [
     "SUITES",
@@ -16,10 +16,10 @@ __all__ = [
     "RolloutConfig",
     "Setting",
     "load_tasks",
-    "merge",
+    "merge_results",
     "postprocess_gripper",
     "preprocess_image",
-    "run",
     "run_episode",
+    "run_rollouts",
     "suite_spec",
 ]

@@ -49,10 +49,8 @@ SUITES: dict[str, SuiteSpec] = {
         SuiteSpec("libero_object", "Object", 280),
         SuiteSpec("libero_goal", "Goal", 300),
         SuiteSpec("libero_10", "Long", 520),
-        SuiteSpec("libero_90", "LIBERO-90", 400),
     )
 }
-PAPER_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 
 
 def suite_spec(name: str) -> SuiteSpec:

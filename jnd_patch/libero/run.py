@@ -16,36 +16,22 @@ from contextlib import contextmanager
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
 
+from ..adapters import TINY, Policy, load_policy
+from ..adapters import resolve_device as check_device
 from ..errors import JNDPatchError
-from ..layout import VisualLayout
 from . import protocol
 from .env import LiberoTask, load_tasks
-from .metrics import TIMING_NAMES, PrefillMeter, QueryStats, QueryTimer, query_stats
+from .metrics import TIMING_NAMES, QueryStats, QueryTimer, query_stats
 from .records import append_record, episode_key, owns, read_records, shard_file
 from .tables import TINY_WARNING, markdown, summarize, write_results
 
-TINY_MODELS = ("tiny", "tiny-oft")
 VANILLA = "none"
-DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
-
-
-class Policy(Protocol):
-    """What ``jnd_patch.adapters.load_policy`` returns (the part the rollout uses)."""
-
-    family: str
-    model: nn.Module
-    layout: VisualLayout | None
-    views: int
-    chunk: int
-    uses_proprio: bool
-
-    def predict(self, images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> np.ndarray: ...
 
 
 @dataclass
@@ -74,8 +60,7 @@ def _device_of(model: nn.Module) -> torch.device:
 
 def run_episode(policy: Policy, task: LiberoTask, trial: int, *, handle: Any = None, max_steps: int | None = None,
                 on_query: Callable[[Observation], None] | None = None, recorder: Any = None,
-                meter: PrefillMeter | None = None, timer: QueryTimer | None = None,
-                result: EpisodeResult | None = None) -> EpisodeResult:
+                timer: QueryTimer | None = None, result: EpisodeResult | None = None) -> EpisodeResult:
     """Roll out trial ``trial`` of ``task`` (a :class:`~jnd_patch.libero.env.LiberoTask`, whose
     environment is created once and reused) exactly as the public evaluation does.
 
@@ -87,39 +72,35 @@ def run_episode(policy: Policy, task: LiberoTask, trial: int, *, handle: Any = N
     ``result`` to keep what was measured if the episode raises.
     """
     result = EpisodeResult() if result is None else result
-    own_meter = meter is None
-    meter = PrefillMeter(policy.model, policy.layout) if own_meter else meter
     timer = QueryTimer(_device_of(policy.model)) if timer is None else timer
     result.timing = timer.method
     limit = task.max_steps if max_steps is None else max_steps
+    vanilla_flops = policy.vanilla_prefill_flops(task.instruction)
     if handle is not None:
         handle.reset()
-    try:
-        obs = task.reset(trial)
-        env = task.env()
-        for _ in range(protocol.WAIT_STEPS):
-            obs, _, _, _ = env.step(list(protocol.DUMMY_ACTION))
-        queue: deque[np.ndarray] = deque()
-        while result.steps < limit:
-            if not queue:
-                images = [protocol.preprocess_image(im) for im in protocol.camera_images(obs, policy.views)]
-                proprio = protocol.proprio_state(obs) if policy.uses_proprio else None
-                ob = Observation(images=images, instruction=task.instruction, proprio=proprio, step=result.steps)
-                if on_query is not None:
-                    on_query(ob)
-                actions, ms = timer(lambda ob=ob: policy.predict(ob.images, ob.instruction, ob.proprio))
-                result.queries.append(query_stats(handle.last_step if handle is not None else None, ms, meter))
-                if recorder is not None and handle is not None:
-                    recorder.add(handle, len(result.queries) - 1)
-                queue.extend(protocol.postprocess_gripper(np.asarray(actions).reshape(-1, 7)))
-            obs, _, done, _ = env.step(queue.popleft().tolist())
-            result.steps += 1
-            if done:
-                result.success = True
-                break
-    finally:
-        if own_meter:
-            meter.close()
+    obs = task.reset(trial)
+    env = task.env()
+    for _ in range(protocol.WAIT_STEPS):
+        obs, _, _, _ = env.step(list(protocol.DUMMY_ACTION))
+    queue: deque[np.ndarray] = deque()
+    while result.steps < limit:
+        if not queue:
+            images = [protocol.preprocess_image(im) for im in protocol.camera_images(obs, policy.views)]
+            proprio = protocol.proprio_state(obs) if policy.uses_proprio else None
+            ob = Observation(images=images, instruction=task.instruction, proprio=proprio, step=result.steps)
+            if on_query is not None:
+                on_query(ob)
+            actions, ms = timer(lambda ob=ob: policy.predict(ob.images, ob.instruction, ob.proprio))
+            report = handle.last_step if handle is not None else None
+            result.queries.append(query_stats(report, ms, vanilla_flops))
+            if recorder is not None and handle is not None:
+                recorder.add(handle, len(result.queries) - 1)
+            queue.extend(protocol.postprocess_gripper(np.asarray(actions).reshape(-1, 7)))
+        obs, _, done, _ = env.step(queue.popleft().tolist())
+        result.steps += 1
+        if done:
+            result.success = True
+            break
     return result
 
 
@@ -159,6 +140,7 @@ class RolloutConfig:
     save_every: int = 1
     retry_errors: bool = False
     progress: bool = True
+    threads: int | None = None  # torch CPU threads; None: 1 on CPU (see Rollout), untouched on GPU
 
     def settings(self) -> list[Setting]:
         out = [Setting(VANILLA, 0.0, "-")] if VANILLA in self.policies else []
@@ -180,35 +162,19 @@ def check_config(cfg: RolloutConfig) -> None:
             "file written by jnd_patch.save_estimator, trained for this checkpoint), or choose another ranker, "
             "e.g. --ranker vla_cache or --ranker random"
         )
-    if cfg.trials < 1 or (cfg.max_steps is not None and cfg.max_steps < 1) or cfg.save_every < 1:
-        raise JNDPatchError("--trials, --max-steps and --save-every must be positive")
+    positive = [cfg.trials, cfg.save_every, cfg.max_steps or 1, cfg.threads or 1]
+    if min(positive) < 1:
+        raise JNDPatchError("--trials, --max-steps, --save-every and --threads must be positive")
 
 
 def resolve_device(name: str) -> torch.device:
-    """``auto``: CUDA if present (``cuda:LOCAL_RANK`` under accelerate), else CPU; CUDA asked for but absent is refused."""
+    """``auto``: CUDA if present, else CPU; plain ``cuda`` is ``cuda:LOCAL_RANK`` (one GPU per
+    ``accelerate launch`` process). CUDA asked for but absent is refused (``adapters.resolve_device``)."""
     if name == "auto":
         name = "cuda" if torch.cuda.is_available() else "cpu"
-    try:
-        dev = torch.device(name)
-    except RuntimeError as exc:
-        raise JNDPatchError(f"--device {name!r} is not a torch device ({exc}); use cpu, cuda or cuda:N") from exc
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise JNDPatchError(
-                f"--device {name}: CUDA is not available here (torch {torch.__version__}, "
-                "torch.cuda.is_available() is False); use --device cpu, or a CUDA build of torch on a GPU machine"
-            )
-        if dev.index is None:
-            dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")))
-    return dev
-
-
-def resolve_dtype(name: str, device: torch.device) -> torch.dtype:
-    if name == "auto":
-        return torch.bfloat16 if device.type == "cuda" else torch.float32
-    if name not in DTYPES:
-        raise JNDPatchError(f"--dtype {name!r}: use one of auto, {', '.join(DTYPES)}")
-    return DTYPES[name]
+    if name == "cuda" and torch.cuda.is_available():
+        name = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    return check_device(name)
 
 
 def expand(template: str | None, suite: str) -> str | None:
@@ -216,10 +182,12 @@ def expand(template: str | None, suite: str) -> str | None:
     return None if template is None else template.replace("{suite}", suite.replace("_", "-"))
 
 
-def default_loader(name: str, *, device: torch.device, dtype: torch.dtype, suite: str) -> Policy:
-    from ..adapters import load_policy
-
+def default_loader(name: str, *, device: torch.device, dtype: str | None, suite: str) -> Policy:
     return load_policy(name, device=device, dtype=dtype, suite=suite, unnorm_key=suite)
+
+
+def is_random_stand_in(name: str) -> bool:
+    return name in TINY
 
 
 @dataclass
@@ -227,9 +195,12 @@ class _Loaded:
     name: str
     policy: Policy
     estimator: Any
-    meter: PrefillMeter
     timer: QueryTimer
     random_weights: bool
+
+
+def _dtype_name(policy: Policy) -> str:
+    return str(next(policy.model.parameters()).dtype).removeprefix("torch.")
 
 
 class _StopRun(Exception):
@@ -243,7 +214,11 @@ class Rollout:
         check_config(cfg)
         self.cfg, self.loader = cfg, loader
         self.device = resolve_device(cfg.device)
-        self.dtype = resolve_dtype(cfg.dtype, self.device)
+        if cfg.threads is not None or self.device.type == "cpu":
+            # The simulator renders (llvmpipe) in this process on the same cores; a multi-threaded
+            # torch then spin-waits against it (measured here: 5 s instead of 0.15 s per tiny query).
+            torch.set_num_threads(cfg.threads or 1)
+        self.dtype = None if cfg.dtype == "auto" else cfg.dtype  # load_policy's default: bf16 for 7B on CUDA
         self.out = Path(cfg.out)
         self.path = shard_file(self.out, cfg.shard)
         self.loaded: _Loaded | None = None
@@ -262,7 +237,6 @@ class Rollout:
         if self.loaded is not None and self.loaded.name == name:
             return self.loaded
         if self.loaded is not None:
-            self.loaded.meter.close()
             self.loaded = None
             if self.device.type == "cuda":
                 torch.cuda.empty_cache()
@@ -274,13 +248,11 @@ class Rollout:
 
             estimator = load_estimator(est_path, device=self.device)
         self._preflight(name, policy, estimator, est_path)
-        loaded = _Loaded(name, policy, estimator, PrefillMeter(policy.model, policy.layout),
-                         QueryTimer(_device_of(policy.model)),
-                         name in TINY_MODELS or bool(getattr(policy, "random_weights", False)))
+        loaded = _Loaded(name, policy, estimator, QueryTimer(_device_of(policy.model)), is_random_stand_in(name))
         self._warm_up(loaded, suite)
         self.loaded = loaded
         self._say(f"model {name}: {policy.family}, {policy.views} view(s), chunk {policy.chunk}, "
-                  f"{self.device} {str(self.dtype).removeprefix('torch.')}; latency by "
+                  f"{self.device} {_dtype_name(policy)}; latency by "
                   f"{TIMING_NAMES[loaded.timer.method]}")
         if loaded.random_weights:
             self._say(TINY_WARNING.replace("**", ""))
@@ -322,7 +294,8 @@ class Rollout:
         for s, ts in tasks.items():
             for t in ts:
                 if cfg.trials > t.num_trials:
-                    raise JNDPatchError(f"--trials {cfg.trials}: {s} task {t.task_id} has {t.num_trials} initial states")
+                    raise JNDPatchError(f"--trials {cfg.trials}: {s} task {t.task_id} has only {t.num_trials} "
+                                        "initial states")
         done = {r["key"]: r for r in read_records(self.out)}
         pairs = [(t, trial) for s in cfg.suites for t in tasks[s] for trial in range(cfg.trials)]
         mine = [p for i, p in enumerate(pairs) if owns(i, cfg.shard)]
@@ -383,7 +356,7 @@ class Rollout:
         t0 = time.perf_counter()
         try:
             run_episode(loaded.policy, task, trial, handle=handle, max_steps=self.cfg.max_steps, recorder=recorder,
-                        meter=loaded.meter, timer=loaded.timer, result=result)
+                        timer=loaded.timer, result=result)
         except KeyboardInterrupt:
             error, interrupted = "KeyboardInterrupt: interrupted by the user (Ctrl-C)", True
             task.close()
@@ -423,8 +396,8 @@ class Rollout:
             "error": error, "queries": len(q),
             "latency_ms": [x.latency_ms for x in q], "flops": [x.flops for x in q],
             "relative_flops": [x.relative_flops for x in q], "achieved": [x.achieved for x in q],
-            "prefill_tokens": next((x.prefill_tokens for x in q if x.prefill_tokens), None),
-            "timing": result.timing, "device": str(self.device), "dtype": str(self.dtype).removeprefix("torch."),
+            "prefill_tokens": loaded.policy.prefill_tokens(task.instruction),
+            "timing": result.timing, "device": str(self.device), "dtype": _dtype_name(loaded.policy),
             "shard": list(self.cfg.shard), "frames": frames, "wall_s": wall_s,
             "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
@@ -444,13 +417,13 @@ class Rollout:
         return rows
 
 
-def run(cfg: RolloutConfig, loader: Callable[..., Policy] = default_loader) -> list[dict[str, Any]]:
+def run_rollouts(cfg: RolloutConfig, loader: Callable[..., Policy] = default_loader) -> list[dict[str, Any]]:
     """Run (or resume) the rollouts of ``cfg``; returns the table rows of everything in ``cfg.out``."""
     protocol.set_seed(cfg.seed)
     return Rollout(cfg, loader).run()
 
 
-def merge(out_dir: str | Path) -> tuple[list[dict[str, Any]], str]:
+def merge_results(out_dir: str | Path) -> tuple[list[dict[str, Any]], str]:
     """Merge every shard's JSONL in ``out_dir`` into results.json and results.md."""
     out_dir = Path(out_dir)
     if not any(out_dir.glob("episodes*.jsonl")):

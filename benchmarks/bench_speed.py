@@ -1,11 +1,13 @@
-"""Stale-KV reuse speed on an OpenVLA-shaped random model scaled to a CPU.
+"""Speed of stale-KV reuse and budgeted pruning on an OpenVLA-shaped random model scaled to a CPU.
 
 Same layout and token counts as OpenVLA (BOS + 256 visual + prompt, 7 action tokens,
 32 layers, so the paper's layer indices apply unchanged), narrower (hidden 512). Prints,
-side by side in one run: prefill time, per-action time (prefill + 6 decode steps), the
-plugin's own per-step overhead (estimator + selection) and the analytic relative FLOPs.
+side by side in one run (settings interleaved step by step): prefill time, per-action
+time (prefill + 6 decode steps), the plugin's own per-step overhead (estimator +
+selection) and the analytic relative FLOPs, one row per policy x ratio x ranker.
 
-    python benchmarks/bench_reuse.py [--hidden 512] [--repeats 5]
+    python benchmarks/bench_speed.py [--hidden 512] [--repeats 5] [--rankers jnd random]
+        [--settings strict_guarded:0.6 budgeted:0.75 ...]
 """
 
 from __future__ import annotations
@@ -74,17 +76,31 @@ def control_step(vla, ids, prev, pv, clock, handle) -> dict[str, float]:
     return out
 
 
-def measure_all(vla, est, ids, frames, settings, policy) -> dict[str, dict[str, float]]:
+Setting = tuple[str, str | None, float, str]  # name, policy (None = vanilla), ratio, ranker
+DEFAULT_SETTINGS = ["strict_guarded:0.3", "strict_guarded:0.6", "strict_guarded:0.8", "budgeted:0.25",
+                    "budgeted:0.5", "budgeted:0.75", "budgeted:0.875"]
+
+
+def parse_settings(specs: list[str], rankers: list[str]) -> list[Setting]:
+    out: list[Setting] = [("vanilla", None, 0.0, "-")]
+    for spec in specs:
+        policy, _, ratio = spec.partition(":")
+        for ranker in rankers:
+            out.append((f"{policy} {float(ratio):g} {ranker}", policy, float(ratio), ranker))
+    return out
+
+
+def measure_all(vla, est, ids, frames, settings: list[Setting]) -> dict[str, dict[str, float]]:
     """Settings interleaved within each step so drift hits all of them alike; medians."""
     clock = DecoderClock(vla.language_model.model)
-    samples: dict[str, list[dict[str, float]]] = {name: [] for name, _ in settings}
+    samples: dict[str, list[dict[str, float]]] = {s[0]: [] for s in settings}
     with torch.no_grad():
         for i in range(1, len(frames)):
-            for name, ratio in settings:
-                if ratio is None:
+            for name, policy, ratio, ranker in settings:
+                if policy is None:
                     samples[name].append(control_step(vla, ids, frames[i - 1], frames[i], clock, None))
                     continue
-                with jnd_patch.apply(vla, est, policy=policy, ratio=ratio) as handle:
+                with jnd_patch.apply(vla, est, policy=policy, ratio=ratio, ranker=ranker) as handle:
                     samples[name].append(control_step(vla, ids, frames[i - 1], frames[i], clock, handle))
     return {name: {k: statistics.median(s[k] for s in rows) for k in rows[0]} for name, rows in samples.items()}
 
@@ -94,8 +110,8 @@ def main() -> None:
     ap.add_argument("--hidden", type=int, default=512)
     ap.add_argument("--layers", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=5, help="control steps measured per setting")
-    ap.add_argument("--ratios", type=float, nargs="+", default=[0.0, 0.3, 0.6, 0.8])
-    ap.add_argument("--policy", default="strict_guarded")
+    ap.add_argument("--settings", nargs="+", default=DEFAULT_SETTINGS, help="policy:ratio pairs")
+    ap.add_argument("--rankers", nargs="+", default=["jnd"], help="one row per ranker for every setting")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -107,12 +123,11 @@ def main() -> None:
     frames = moving_object_frames(args.repeats + 1)
     with torch.no_grad():  # warm-up
         vla.predict_action_tokens(ids, frames[0])
-    settings = [("vanilla", None)] + [(f"{args.policy} {r:.1f}", r) for r in args.ratios]
-    results = measure_all(vla, est, ids, frames, settings, args.policy)
+    results = measure_all(vla, est, ids, frames, parse_settings(args.settings, args.rankers))
     base = results["vanilla"]
     print(f"OpenVLA-shaped random model: {args.layers} layers, hidden {args.hidden}, 282-token prefill, "
           f"{torch.get_num_threads()} CPU threads, median of {args.repeats} steps (wall clock)\n")
-    print("| setting | rel. FLOPs (decoder) | decoder prefill ms | / vanilla | full prefill ms | / vanilla "
+    print("| policy ratio ranker | rel. FLOPs (decoder) | decoder prefill ms | / vanilla | full prefill ms | / vanilla "
           "| per-action ms | / vanilla | plugin overhead ms (% of vanilla action) |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, m in results.items():

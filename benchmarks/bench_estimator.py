@@ -1,0 +1,193 @@
+"""Train an Action-JND estimator for a tiny model on CPU, then measure how well it ranks tokens.
+
+1. Episodes: synthetic moving-object episodes (``jnd_patch.tiny.moving_object_frames``; each
+   episode its own scene, object speed and instruction), written to observation shards; or
+   ``--data DIR``: shards collected in LIBERO (``python -m jnd_patch.estimators.collect``).
+   The last ``--eval-episodes`` episodes are held out.
+2. Training: ``jnd_patch.estimators.train.train`` on the training episodes (paper objective,
+   lambda_act = 1, lambda_mag = 0.01 for OpenVLA; 3e-4 / 5e-4 per view for OFT).
+3. Evaluation on held-out consecutive frame pairs (``handle.reset()`` per episode, then every
+   frame in order; the first frame of an episode has no previous step and is not scored):
+   deviation of the patched model's actions from the unpatched model's at KV reuse 0.6 / 0.8
+   (``strict_guarded``) and pruning 0.75 / 0.875 (``budgeted``), for the ``jnd`` ranker (the
+   trained estimator), ``jnd`` with the untrained initial estimator, ``random`` and ``vla_cache``.
+   OpenVLA-shaped: agreement of the 7 greedy action tokens and KL(P_vanilla || P_patched) over
+   the 256 action bins at the 7 positions of the patched model's own greedy decode; OFT-shaped:
+   L1 between the (8, 7) action chunks.
+
+The tiny models have random weights: what they do with an image is arbitrary, so the numbers
+say whether the estimator learned *that* model's sensitivities, not anything about a real VLA.
+
+    python benchmarks/bench_estimator.py [--policy tiny|tiny-oft] [--data DIR] [--train-steps 100]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import jnd_patch
+from jnd_patch.estimators.data import ObservationSample, ShardDataset, ShardWriter, episodes
+from jnd_patch.estimators.objective import Objective, discrete_action_kl
+from jnd_patch.estimators.train import TrainConfig, tiny_target, train
+from jnd_patch.tiny import moving_object_frames
+
+SETTINGS = (("strict_guarded", 0.6), ("strict_guarded", 0.8), ("budgeted", 0.75), ("budgeted", 0.875))
+RANKERS = ("jnd", "jnd-untrained", "random", "vla_cache")
+INSTRUCTIONS = ("put the red block in the basket", "pick up the red block", "push the red block to the left",
+                "move the red block next to the plate")
+
+
+def synthetic_episodes(n: int, steps: int, views: int, seed: int) -> list[list[ObservationSample]]:
+    """Moving-object episodes as uint8 frames (views: primary, and a second scene as the wrist view)."""
+    lay = jnd_patch.VisualLayout()
+    out = []
+    for ep in range(n):
+        speed = 3 + (seed + ep) % 6
+        per_view = [moving_object_frames(steps, seed=seed + ep + 1000 * v, speed=speed + 2 * v) for v in range(views)]
+        rng = np.random.default_rng(seed + ep)
+        start, drift = rng.uniform(-1, 1, 8), rng.uniform(-0.05, 0.05, 8)
+        eps = []
+        for t in range(steps):
+            frames = np.concatenate([(lay.frames(pv[t]).permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
+                                     for pv in per_view])
+            proprio = (start + t * drift).astype(np.float32) if views == 2 else None
+            eps.append(ObservationSample(frames, INSTRUCTIONS[ep % len(INSTRUCTIONS)], proprio, ep, t))
+        out.append(eps)
+    return out
+
+
+def write(eps: list[list[ObservationSample]], out: Path, description: dict) -> Path:
+    with ShardWriter(out, shard_size=64, description=description) as w:
+        for e in eps:
+            for s in e:
+                w.add(s.frames, s.instruction, s.proprio, episode=s.episode, step=s.step)
+    return out
+
+
+def respond(target, sample: ObservationSample):
+    """The model's action response: (tokens, logits) for OpenVLA-shaped, the chunk for OFT-shaped."""
+    x = target.inputs(sample)
+    with torch.no_grad():
+        if x.proprio is not None:
+            return target.model.action_chunk(x.input_ids, x.pixel_values, x.proprio)
+        return target.model.predict_action_tokens(x.input_ids, x.pixel_values)
+
+
+def deviation(ref, got) -> dict[str, float]:
+    if isinstance(ref, torch.Tensor):
+        return {"L1": float((ref - got).abs().sum(-1).mean())}
+    return {"agree": float((ref[0] == got[0]).float().mean()), "KL": float(discrete_action_kl(ref[1], got[1]))}
+
+
+def evaluate(target, held_out, estimators, settings, rankers) -> list[dict]:
+    vanilla = [[respond(target, s) for s in e] for e in held_out]
+    rows = []
+    for policy, ratio in settings:
+        for ranker in rankers:
+            est = estimators["untrained" if ranker == "jnd-untrained" else "trained"]
+            metrics: dict[str, list[float]] = {}
+            flops, compressed = [], []
+            with jnd_patch.apply(target.model, est, policy=policy, ratio=ratio,
+                                 ranker="jnd" if ranker.startswith("jnd") else ranker) as handle:
+                for e, refs in zip(held_out, vanilla, strict=True):
+                    handle.reset()
+                    for t, (s, ref) in enumerate(zip(e, refs, strict=True)):
+                        got = respond(target, s)
+                        if t == 0:
+                            continue
+                        for k, v in deviation(ref, got).items():
+                            metrics.setdefault(k, []).append(v)
+                        rep = handle.last_step
+                        flops.append(rep.relative_flops)
+                        compressed.append((rep.pruned or max(rep.reused.values(), default=0)) / rep.num_visual)
+            rows.append({"policy": policy, "ratio": ratio, "ranker": ranker, "pairs": len(flops),
+                         "compressed": statistics.mean(compressed), "rel_flops": statistics.mean(flops),
+                         **{k: statistics.mean(v) for k, v in metrics.items()},
+                         **{f"{k}_sd": statistics.pstdev(v) for k, v in metrics.items()}})
+    return rows
+
+
+def table(rows: list[dict]) -> str:
+    metrics = [k for k in ("agree", "KL", "L1") if k in rows[0]]
+    head = "| setting | ranker | pairs | compressed | rel. FLOPs | " + " | ".join(
+        {"agree": "token agreement", "KL": "KL (bins)", "L1": "chunk L1"}[m] for m in metrics) + " |"
+    lines = [head, "|" + "---|" * (5 + len(metrics))]
+    for r in rows:
+        vals = " | ".join(f"{r[m]:.4f} ± {r[m + '_sd']:.4f}" for m in metrics)
+        lines.append(f"| {r['policy']} {r['ratio']:g} | {r['ranker']} | {r['pairs']} | {r['compressed']:.3f} | "
+                     f"{r['rel_flops']:.3f} | {vals} |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--policy", choices=("tiny", "tiny-oft"), default="tiny")
+    p.add_argument("--data", help="observation shards (e.g. from jnd_patch.estimators.collect) instead of synthetic")
+    p.add_argument("--train-episodes", type=int, default=16)
+    p.add_argument("--eval-episodes", type=int, default=4)
+    p.add_argument("--steps-per-episode", type=int, default=16, help="synthetic episodes only")
+    p.add_argument("--eval-steps", type=int, default=10, help="frames per held-out episode")
+    p.add_argument("--train-steps", type=int, default=100)
+    p.add_argument("--batch-size", type=int, default=2)
+    p.add_argument("--lr", type=float, default=3e-4)
+    p.add_argument("--lambda-mag", type=float, nargs="+", default=None)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1: no spin-waiting on a shared CPU)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--save", help="also write the trained estimator here")
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(args.seed)
+    target = tiny_target(args.policy, seed=args.seed)
+    views = target.views
+    work = Path(tempfile.mkdtemp(prefix="bench_estimator_"))
+    if args.data:
+        all_eps = episodes(ShardDataset(args.data, shuffle=False))
+        source = f"shards {args.data}"
+    else:
+        n = args.train_episodes + args.eval_episodes
+        all_eps = synthetic_episodes(n, args.steps_per_episode, views, args.seed)
+        source = "synthetic moving-object episodes (jnd_patch.tiny.moving_object_frames)"
+    if len(all_eps) <= args.eval_episodes:
+        raise SystemExit(f"{len(all_eps)} episodes: need more than --eval-episodes {args.eval_episodes}")
+    train_eps, held_out = all_eps[: -args.eval_episodes], [e[: args.eval_steps] for e in all_eps[-args.eval_episodes:]]
+    train_dir = write(train_eps, work / "train", {"source": source, "split": "train"})
+    n_train = sum(len(e) for e in train_eps)
+    print(f"data: {source}; {len(train_eps)} training episodes ({n_train} frames), {len(held_out)} held-out "
+          f"episodes ({sum(len(e) - 1 for e in held_out)} consecutive pairs)")
+
+    mag = tuple(args.lambda_mag) if args.lambda_mag else ((3e-4, 5e-4) if views == 2 else (0.01,))
+    untrained = jnd_patch.JNDEstimator(target.estimator_config())
+    trained = jnd_patch.JNDEstimator(target.estimator_config())
+    trained.load_state_dict(untrained.state_dict())
+    config = TrainConfig(steps=args.train_steps, batch_size=args.batch_size, lr=args.lr,
+                         objective=Objective(lambda_mag=mag), seed=args.seed)
+    t0 = time.perf_counter()
+    hist = train(target, ShardDataset(train_dir, loop=True, seed=args.seed), trained, config, out=args.save,
+                 progress=True)
+    k = max(1, len(hist) // 10)
+    first, last = hist[:k], hist[-k:]
+
+    def avg(rows, key):
+        return statistics.mean(r[key] for r in rows)
+
+    print(f"training: {args.train_steps} steps x {args.batch_size} obs in {time.perf_counter() - t0:.0f} s, "
+          f"lambda_mag {mag}; first/last {k} steps: loss {avg(first, 'loss'):.4f} -> {avg(last, 'loss'):.4f}, "
+          f"D_act {avg(first, 'd_act'):.4f} -> {avg(last, 'd_act'):.4f}, M {avg(first, 'M'):.3f} -> "
+          f"{avg(last, 'M'):.3f}, rel score {avg(first, 'score_rel'):.3f} -> {avg(last, 'score_rel'):.3f}")
+    t0 = time.perf_counter()
+    rows = evaluate(target, held_out, {"trained": trained.eval(), "untrained": untrained.eval()}, SETTINGS, RANKERS)
+    print(f"evaluation: {time.perf_counter() - t0:.0f} s\n")
+    print(f"{args.policy} (random weights), deviation from the unpatched model on held-out frame pairs "
+          f"(mean ± sd over pairs):\n")
+    print(table(rows))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,249 @@
+"""Policy adapters: tiny policies end to end, family detection, loading rules and their errors."""
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+import torch
+from packaging.version import Version
+
+import jnd_patch
+from jnd_patch import EstimatorConfig, JNDEstimator, JNDPatchError
+from jnd_patch import adapters as ad
+from jnd_patch.flops import prefill_flops
+from jnd_patch.hooks import compat
+from jnd_patch.tiny import TinyL1RegressionActionHead, frames_to_pixel_values
+
+TASK = "Put the black bowl on the plate"
+
+
+@pytest.fixture(scope="module")
+def tiny() -> ad.Policy:
+    return ad.load_policy("tiny")
+
+
+@pytest.fixture(scope="module")
+def tiny_oft() -> ad.Policy:
+    return ad.load_policy("tiny-oft")
+
+
+def images(n: int, seed: int = 0) -> list[np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return [rng.integers(0, 256, (224, 224, 3), dtype=np.uint8) for _ in range(n)]
+
+
+STATE = np.array([0.1, -0.2, 1.0, 3.0, 0.1, -0.1, 0.03, -0.03])
+
+
+def estimator_for(policy: ad.Policy) -> JNDEstimator:
+    torch.manual_seed(0)
+    cfg = EstimatorConfig(dim=64, reduction=8, views=policy.views, backbone=policy.layout.backbone)
+    return JNDEstimator(cfg).eval()
+
+
+def test_tiny_policy_attributes(tiny, tiny_oft):
+    assert (tiny.family, tiny.views, tiny.chunk, tiny.uses_proprio) == ("openvla", 1, 1, False)
+    assert (tiny_oft.family, tiny_oft.views, tiny_oft.chunk, tiny_oft.uses_proprio) == ("oft", 2, 8, True)
+    assert tiny.layout.backbone == "openvla" and not tiny.layout.bidirectional
+    assert tiny_oft.layout.bidirectional and tiny_oft.layout.action_slots == 56 and tiny_oft.layout.num_visual == 512
+    assert tiny.dtype == torch.float32 and tiny.device == torch.device("cpu")
+
+
+def test_tiny_predict_shapes_dtypes_determinism(tiny, tiny_oft):
+    a = tiny.predict(images(1), TASK)
+    assert a.shape == (1, 7) and a.dtype == np.float64 and np.all(np.abs(a) <= 1)
+    assert np.array_equal(a, tiny.predict(images(1), TASK))
+    assert np.array_equal(a, ad.load_policy("tiny").predict(images(1), TASK))  # same weights, same tokenizer
+    c = tiny_oft.predict(images(2), TASK, STATE)
+    assert c.shape == (8, 7) and c.dtype == np.float64 and np.isfinite(c).all()
+    assert np.array_equal(c, tiny_oft.predict(images(2), TASK, STATE))
+    assert not np.allclose(c, tiny_oft.predict(images(2), TASK, STATE + 0.5))  # proprio is used
+    assert not np.allclose(c, tiny_oft.predict(images(2), "open the drawer", STATE))  # so is the instruction
+    assert not np.allclose(c, tiny_oft.predict(images(2, seed=1), TASK, STATE))  # and the images
+
+
+def test_tiny_predict_is_the_models_own_call(tiny, tiny_oft):
+    """``model_inputs`` are processor-style tensors the patch can invert back to the frames."""
+    imgs = images(2)
+    rgb = torch.from_numpy(np.stack(imgs)).permute(0, 3, 1, 2).float() / 255
+    x = tiny_oft.model_inputs(imgs, TASK, STATE)
+    assert sorted(x) == ["input_ids", "pixel_values", "proprio"]
+    assert x["input_ids"].tolist() == [ad.toy_prompt_ids(TASK)]
+    assert x["pixel_values"].shape == (1, 12, 224, 224) and x["proprio"].shape == (1, 8)
+    assert torch.equal(x["pixel_values"], frames_to_pixel_values(rgb))
+    assert torch.allclose(tiny_oft.layout.frames(x["pixel_values"]), rgb, atol=1e-5)
+    direct = tiny_oft.model.predict_action(x["input_ids"], x["pixel_values"], torch.tensor(STATE, dtype=torch.float32))
+    assert np.array_equal(tiny_oft.predict(imgs, TASK, STATE), direct)
+    y = tiny.model_inputs(imgs[:1], TASK)
+    assert sorted(y) == ["input_ids", "pixel_values"] and y["pixel_values"].shape == (1, 6, 224, 224)
+    assert np.array_equal(tiny.predict(imgs[:1], TASK)[0], tiny.model.predict_action(**y))
+    with pytest.raises(JNDPatchError, match="needs proprio"):
+        tiny_oft.model_inputs(imgs, TASK)
+
+
+@pytest.mark.parametrize("which", ["tiny", "tiny-oft"])
+def test_one_line_apply_on_policy_model(tiny, tiny_oft, which):
+    policy = tiny if which == "tiny" else tiny_oft
+    imgs, state = images(policy.views), STATE if policy.uses_proprio else None
+    ref = policy.predict(imgs, TASK, state)
+    with jnd_patch.apply(policy.model, estimator_for(policy), policy="strict_guarded", ratio=0.6) as handle:
+        first = policy.predict(imgs, TASK, state)
+        second = policy.predict(imgs, TASK, state)  # unchanged observation: reuse is exact
+        step = handle.last_step
+    assert step.reused[max(step.reused)] == round(0.6 * policy.layout.num_visual)
+    assert np.allclose(first, ref, atol=1e-5) and np.allclose(second, ref, atol=1e-5)
+
+
+def test_prefill_tokens_and_flops(tiny, tiny_oft):
+    for policy in (tiny, tiny_oft):
+        seen: list[int] = []
+
+        def record(module, args, kwargs, seen=seen):
+            if kwargs.get("inputs_embeds") is not None:
+                seen.append(kwargs["inputs_embeds"].shape[1])
+
+        decoder = jnd_patch.layout.resolve_model(policy.model, None).decoder
+        hook = decoder.register_forward_pre_hook(record, with_kwargs=True)
+        try:
+            policy.predict(images(policy.views), TASK, STATE)
+        finally:
+            hook.remove()
+        n = policy.prefill_tokens(TASK)
+        assert seen[0] == n
+        cfg = decoder.config
+        assert policy.vanilla_prefill_flops(TASK) == prefill_flops([n] * cfg.num_hidden_layers, cfg.hidden_size,
+                                                                   cfg.intermediate_size)
+    words = len(ad.toy_prompt_ids(TASK))
+    assert tiny.prefill_tokens(TASK) == words + 1 + 256  # NOTES: 271 + n on the real tokenizer
+    assert tiny_oft.prefill_tokens(TASK) == words + 1 + 512 + 1 + 57
+
+
+def test_toy_tokenizer():
+    ids = ad.toy_prompt_ids(TASK)
+    assert ids[0] == 1 and all(3 <= i < 31000 for i in ids[1:])
+    assert ids == ad.toy_prompt_ids(TASK.lower())  # the prompt lower-cases the instruction
+    assert ids != ad.toy_prompt_ids("put the red bowl on the plate")
+    assert ad.prompt(TASK) == "In: What action should the robot take to put the black bowl on the plate?\nOut:"
+
+
+def test_predict_input_errors(tiny, tiny_oft):
+    with pytest.raises(JNDPatchError, match="takes 2 image"):
+        tiny_oft.predict(images(1), TASK, STATE)
+    with pytest.raises(JNDPatchError, match="as a list"):
+        tiny.predict(images(1)[0], TASK)
+    with pytest.raises(JNDPatchError, match="uint8 numpy array"):
+        tiny.predict([images(1)[0].astype(np.float32)], TASK)
+    with pytest.raises(JNDPatchError, match=r"shape \(224, 224, 3\)"):
+        tiny.predict([np.zeros((256, 256, 3), np.uint8)], TASK)
+    with pytest.raises(JNDPatchError, match="needs proprio"):
+        tiny_oft.predict(images(2), TASK)
+    with pytest.raises(JNDPatchError, match="needs proprio"):
+        tiny_oft.predict(images(2), TASK, STATE[:7])
+    with pytest.raises(JNDPatchError, match="non-empty string"):
+        tiny.predict(images(1), "  ")
+
+
+def test_family_detection(tmp_path):
+    cfg = {"model_type": "openvla", "architectures": ["OpenVLAForActionPrediction"]}
+    assert ad.detect_family(cfg, ["config.json", "model-00001-of-00003.safetensors"]) == "openvla"
+    oft_files = ["config.json", "action_head--150000_checkpoint.pt", "proprio_projector--150000_checkpoint.pt"]
+    assert ad.detect_family(cfg, oft_files) == "oft"
+    with pytest.raises(JNDPatchError, match="neither OpenVLA nor OpenVLA-OFT"):
+        ad.detect_family({"model_type": "llava", "architectures": ["LlavaForConditionalGeneration"]})
+    (tmp_path / "config.json").write_text(json.dumps(cfg))
+    assert ad.family_of(str(tmp_path)) == "openvla"
+    (tmp_path / oft_files[1]).write_bytes(b"")
+    assert ad.family_of(str(tmp_path)) == "oft"
+    for hub_id in ad.OPENVLA_HUB:
+        assert ad.family_of(hub_id) == "openvla"
+    for hub_id in ad.OFT_HUB:
+        assert ad.family_of(hub_id) == "oft"
+    assert (ad.family_of("tiny"), ad.family_of("tiny-oft")) == ("openvla", "oft")
+    assert set(ad.OPENVLA_HUB.values()) == set(ad.SUITES)
+
+
+def test_checkpoint_directory_errors(tmp_path):
+    with pytest.raises(JNDPatchError, match="no config.json"):
+        ad.load_policy(str(tmp_path))
+    (tmp_path / "config.json").write_text("{not json")
+    with pytest.raises(JNDPatchError, match="not readable JSON"):
+        ad.load_policy(str(tmp_path))
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "bert"}))
+    with pytest.raises(JNDPatchError, match="neither OpenVLA nor OpenVLA-OFT"):
+        ad.load_policy(str(tmp_path))
+    (tmp_path / "action_head--1_checkpoint.pt").write_bytes(b"")
+    (tmp_path / "action_head--2_checkpoint.pt").write_bytes(b"")
+    with pytest.raises(JNDPatchError, match="exactly one action_head"):
+        ad._component_file(str(tmp_path), "action_head")
+
+
+def test_unknown_names_and_arguments():
+    with pytest.raises(JNDPatchError, match="unknown policy 'openvla-13b'"):
+        ad.load_policy("openvla-13b")
+    with pytest.raises(JNDPatchError, match="unknown suite 'libero_90'"):
+        ad.load_policy("tiny", suite="libero_90")
+    with pytest.raises(JNDPatchError, match="unknown dtype 'int8'"):
+        ad.load_policy("tiny", dtype="int8")
+    with pytest.raises(JNDPatchError, match="invalid device"):
+        ad.load_policy("tiny", device="gpu0")
+
+
+def test_cuda_asked_for_but_absent(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(JNDPatchError, match="asked for CUDA"):
+        ad.load_policy("tiny", device="cuda")
+    with pytest.raises(JNDPatchError, match="asked for CUDA"):
+        ad.load_policy("openvla/openvla-7b-finetuned-libero-goal", device="cuda:0")
+
+
+def test_dtype_defaults():
+    cpu, cuda = torch.device("cpu"), torch.device("cuda")
+    assert ad.resolve_dtype(None, cuda, real=True) == torch.bfloat16
+    assert ad.resolve_dtype(None, cpu, real=True) == torch.float32
+    assert ad.resolve_dtype(None, cuda, real=False) == torch.float32
+    assert ad.resolve_dtype("fp16", cpu, real=True) == torch.float16
+
+
+def test_real_checkpoints_refuse_new_transformers(monkeypatch):
+    monkeypatch.setattr(compat, "VERSION", Version("5.27.1"))
+    with pytest.raises(JNDPatchError, match="install transformers==4.40.1"):
+        ad.load_policy("openvla/openvla-7b-finetuned-libero-spatial")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("prismatic") is not None, reason="openvla-oft code is installed")
+def test_oft_checkpoint_without_oft_code(monkeypatch, tmp_path):
+    monkeypatch.setattr(compat, "VERSION", Version("4.40.1"))
+    with pytest.raises(JNDPatchError, match="need the openvla-oft code"):
+        ad.load_policy("moojink/openvla-7b-oft-finetuned-libero-10")
+
+
+def test_unnorm_key_resolution():
+    stats = {"libero_spatial_no_noops": {}, "libero_object_no_noops": {}}
+    assert ad.resolve_unnorm_key(stats, "libero_spatial") == "libero_spatial_no_noops"
+    assert ad.resolve_unnorm_key({"libero_10": {}}, None) == "libero_10"
+    assert ad.resolve_unnorm_key({"libero_10": {}}, "libero_10") == "libero_10"
+    with pytest.raises(JNDPatchError, match="pass suite= or unnorm_key="):
+        ad.resolve_unnorm_key(stats, None)
+    with pytest.raises(JNDPatchError, match="no dataset statistics 'libero_goal'"):
+        ad.resolve_unnorm_key(stats, "libero_goal")
+
+
+def test_normalize_proprio():
+    stats = {"q01": [0.0] * 8, "q99": [2.0] * 8, "mask": [True] * 7 + [False]}
+    out = ad.normalize_proprio(np.array([1.0, 0.0, 2.0, 3.0, -5.0, 0.5, 1.5, 7.0]), stats)
+    assert np.allclose(out, [0.0, -1.0, 1.0, 1.0, -1.0, -0.5, 0.5, 1.0], atol=1e-6)  # unmasked 7.0 is clipped too
+
+
+def test_component_state_loads_into_oft_shaped_head(tmp_path):
+    """OFT saves DDP state dicts (``module.`` prefix); the tiny head has OFT's parameter names."""
+    src, dst = TinyL1RegressionActionHead(16, 16), TinyL1RegressionActionHead(16, 16)
+    path = tmp_path / "action_head--10_checkpoint.pt"
+    torch.save({f"module.{k}": v for k, v in src.state_dict().items()}, path)
+    dst.load_state_dict(ad.load_component_state(path))
+    assert all(torch.equal(a, b) for a, b in zip(src.state_dict().values(), dst.state_dict().values(), strict=True))
+
+
+def test_stock_transformers_warns_for_oft():
+    with pytest.warns(UserWarning, match="trained bidirectional"):
+        ad._warn_if_causal()

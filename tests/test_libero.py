@@ -1,0 +1,332 @@
+"""LIBERO rollouts: the evaluation protocol, the episode loop, records, tables, refusals, and one
+short real episode in the simulator through the rollout script's own code path."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+import jnd_patch
+from jnd_patch import JNDPatchError
+from jnd_patch.adapters import load_policy
+from jnd_patch.libero import protocol, records, tables
+from jnd_patch.libero.run import (
+    EpisodeResult,
+    Observation,
+    Rollout,
+    RolloutConfig,
+    Setting,
+    _StopRun,
+    check_config,
+    run_episode,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Tiny models on a shared CPU: one thread avoids oversubscription."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _script():
+    spec = importlib.util.spec_from_file_location("libero_rollout", ROOT / "examples" / "libero_rollout.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+# ---- protocol -------------------------------------------------------------------------------
+def test_gripper_post_processing():
+    chunk = np.array([[0.1, 0.2, 0.3, 0.4, 0.5, 0.6, g] for g in (0.0, 0.2, 0.5, 0.9, 1.0)])
+    out = protocol.postprocess_gripper(chunk)
+    assert out[:, -1].tolist() == [1.0, 1.0, 0.0, -1.0, -1.0]  # model 0 = close -> LIBERO +1 = close
+    assert np.array_equal(out[:, :6], chunk[:, :6]) and chunk[0, -1] == 0.0  # only the gripper, on a copy
+    assert protocol.postprocess_gripper(chunk[3]).shape == (7,)
+    with pytest.raises(JNDPatchError, match="action"):
+        protocol.postprocess_gripper(np.zeros(6))
+
+
+def test_image_pipeline_rotates_resizes_and_crops():
+    raw = np.zeros((256, 256, 3), np.uint8)
+    raw[:64, :64] = (255, 0, 0)  # top-left red
+    out = protocol.preprocess_image(raw)
+    assert out.shape == (224, 224, 3) and out.dtype == np.uint8
+    assert out[-20:, -20:, 0].mean() > 200 and out[:20, :20, 0].mean() < 30  # now bottom-right
+    assert np.array_equal(protocol.rotate_180(raw), raw[::-1, ::-1])
+
+
+def test_center_crop_keeps_the_central_90_percent():
+    img = np.full((224, 224, 3), 255, np.uint8)
+    assert np.array_equal(protocol.center_crop(img, crop_scale=1.0), img)  # the full box is the identity
+    ramp = np.tile(np.arange(224, dtype=np.uint8)[None, :, None], (224, 1, 3))
+    assert np.array_equal(protocol.center_crop(ramp, crop_scale=1.0), ramp)
+    margin = (224 - 224 * math.sqrt(0.9)) / 2  # ~5.7 px cut on each side
+    thin, wide = img.copy(), img.copy()
+    for a, width in ((thin, int(margin) - 1), (wide, int(margin) + 3)):
+        a[:width], a[-width:], a[:, :width], a[:, -width:] = 0, 0, 0, 0
+    assert protocol.center_crop(thin).min() == 255  # a border inside the margin disappears
+    cropped = protocol.center_crop(wide)
+    assert cropped[0].max() < 255 and cropped[112, 112].min() == 255
+    assert np.array_equal(cropped, cropped[::-1, ::-1])  # centred: symmetric in, symmetric out
+
+
+def test_jpeg_round_trip_is_close_on_a_smooth_image():
+    y, x = np.mgrid[0:224, 0:224]
+    img = np.stack([x, y, (x + y) // 2], -1).astype(np.uint8)
+    back = protocol.jpeg_round_trip(img)
+    assert back.shape == img.shape and 0 < np.abs(back.astype(int) - img).mean() < 2
+
+
+def test_proprio_and_axis_angle():
+    assert np.allclose(protocol.quat_to_axis_angle([0, 0, 0, 1]), 0)
+    s = math.sin(math.pi / 4)
+    assert np.allclose(protocol.quat_to_axis_angle([0, 0, s, s]), [0, 0, math.pi / 2])
+    obs = {"robot0_eef_pos": [1, 2, 3], "robot0_eef_quat": [0, 0, s, s], "robot0_gripper_qpos": [0.04, -0.04]}
+    assert np.allclose(protocol.proprio_state(obs), [1, 2, 3, 0, 0, math.pi / 2, 0.04, -0.04])
+
+
+def test_suites_and_limits():
+    assert {k: v.max_steps for k, v in protocol.SUITES.items()} == {
+        "libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
+    with pytest.raises(JNDPatchError, match="unknown LIBERO suite 'libero_nope'"):
+        protocol.suite_spec("libero_nope")
+
+
+# ---- the episode loop on a scripted stand-in environment ------------------------------------
+class FakeEnv:
+    """Returns a static scene (a moving square in the wrist view); done after ``done_at`` policy steps."""
+
+    def __init__(self, done_at: int | None = None) -> None:
+        rng = np.random.default_rng(0)
+        self.scene = rng.integers(0, 255, (256, 256, 3), dtype=np.uint8)
+        self.actions: list[list[float]] = []
+        self.done_at = done_at
+
+    def obs(self) -> dict:
+        wrist = self.scene.copy()
+        t = len(self.actions)
+        wrist[100:140, 10 + 4 * t: 50 + 4 * t] = 255
+        return {"agentview_image": self.scene, "robot0_eye_in_hand_image": wrist,
+                "robot0_eef_pos": np.array([0.1, 0.2, 0.3]) + 0.01 * t, "robot0_eef_quat": np.array([0, 0, 0, 1.0]),
+                "robot0_gripper_qpos": np.array([0.04, -0.04])}
+
+    def step(self, action):
+        self.actions.append(list(action))
+        policy_steps = len(self.actions) - protocol.WAIT_STEPS
+        return self.obs(), 0.0, self.done_at is not None and policy_steps >= self.done_at, {}
+
+
+class FakeTask:
+    suite, task_id, name, instruction, max_steps = "libero_spatial", 0, "fake", "put the bowl on the plate", 220
+
+    def __init__(self, done_at: int | None = None) -> None:
+        self._env = FakeEnv(done_at)
+        self.closed = 0
+
+    def env(self) -> FakeEnv:
+        return self._env
+
+    def reset(self, trial: int) -> dict:
+        return self._env.obs()
+
+    def close(self) -> None:
+        self.closed += 1
+
+
+def _recording(policy):
+    outputs = []
+    predict = policy.predict
+
+    def wrapped(images, instruction, proprio):
+        out = predict(images, instruction, proprio)
+        outputs.append(out)
+        return out
+
+    policy.predict = wrapped
+    return outputs
+
+
+def test_episode_loop_oft_chunks_proprio_and_gripper():
+    policy = load_policy("tiny-oft")
+    outputs, seen = _recording(policy), []
+    task = FakeTask()
+    result = run_episode(policy, task, 0, max_steps=20, on_query=seen.append)
+    sent = np.array(task.env().actions)
+    assert np.array_equal(sent[: protocol.WAIT_STEPS], np.tile(protocol.DUMMY_ACTION, (protocol.WAIT_STEPS, 1)))
+    assert result.steps == 20 and len(result.queries) == 3 and not result.success  # one query per 8-action chunk
+    expected = protocol.postprocess_gripper(np.concatenate(outputs))[:20]
+    assert np.allclose(sent[protocol.WAIT_STEPS:], expected)
+    assert [o.step for o in seen] == [0, 8, 16]
+    assert all(isinstance(o, Observation) and len(o.images) == 2 for o in seen)
+    assert all(im.shape == (224, 224, 3) and im.dtype == np.uint8 for o in seen for im in o.images)
+    assert np.array_equal(seen[0].images[0], protocol.preprocess_image(task.env().scene))
+    assert seen[1].proprio.shape == (8,) and not np.allclose(seen[0].proprio, seen[1].proprio)
+    assert result.queries[0].relative_flops == 1.0 and result.timing == "wall_clock"
+
+
+def test_episode_loop_with_patch_and_success():
+    policy = load_policy("tiny")
+    task = FakeTask(done_at=5)
+    seen: list[Observation] = []
+    with jnd_patch.apply(policy.model, None, policy="strict_guarded", ratio=0.6, ranker="vla_cache") as handle:
+        result = run_episode(policy, task, 0, handle=handle, on_query=seen.append)
+    assert result.success and result.steps == 5 and len(result.queries) == 5
+    assert seen[0].proprio is None and len(seen[0].images) == 1
+    first, later = result.queries[0], result.queries[1:]
+    assert first.relative_flops == 1.0 and first.achieved == 0.0  # no previous step yet
+    assert all(q.relative_flops < 1.0 and q.achieved == pytest.approx(round(0.6 * 256) / 256) for q in later)
+    vanilla = policy.vanilla_prefill_flops(task.instruction)
+    assert all(q.flops == pytest.approx(q.relative_flops * vanilla) for q in result.queries)
+
+
+# ---- records, sharding, tables ---------------------------------------------------------------
+def test_shards_partition_the_pairs():
+    assert records.parse_shard("1/4") == (1, 4)
+    assert records.parse_shard(None, env={"WORLD_SIZE": "8", "RANK": "3"}) == (3, 8)  # accelerate launch
+    assert records.parse_shard(None, env={}) == (0, 1)
+    for bad in ("4/4", "x", "1/0"):
+        with pytest.raises(JNDPatchError, match="--shard"):
+            records.parse_shard(bad)
+    owners = [[i for i in range(50) if records.owns(i, (s, 3))] for s in range(3)]
+    assert sorted(sum(owners, [])) == list(range(50)) and all(owners)
+
+
+def test_records_resume_and_survive_a_torn_line(tmp_path):
+    path = records.shard_file(tmp_path, (0, 2))
+    records.append_record(path, {"key": "a", "v": 1})
+    records.append_record(path, {"key": "b", "v": 1})
+    records.append_record(records.shard_file(tmp_path, (1, 2)), {"key": "a", "v": 2})  # a retried episode
+    with open(path, "a") as f:
+        f.write('{"key": "c", "v"')  # killed mid-write
+    with pytest.warns(UserWarning, match="unreadable line"):
+        got = {r["key"]: r["v"] for r in records.read_records(tmp_path)}
+    assert got == {"a": 2, "b": 1}
+
+
+def _record(policy, ratio, ranker, suite, success, latency, rel, achieved=0.0, chunk=1, error=None):
+    return {"key": f"{policy}{ratio}{ranker}{suite}{success}{latency}", "model": "tiny", "family": "openvla",
+            "random_weights": True, "policy": policy, "ratio": ratio, "ranker": ranker, "suite": suite,
+            "success": success, "error": error, "latency_ms": latency, "flops": [2e12 * r for r in rel],
+            "relative_flops": rel, "achieved": [achieved] * len(rel), "chunk": chunk, "timing": "wall_clock",
+            "device": "cpu", "max_steps": None}
+
+
+def test_tables_in_the_papers_layout(tmp_path):
+    recs = [
+        _record("none", 0.0, "-", "libero_spatial", True, [40.0, 60.0], [1.0, 1.0]),
+        _record("none", 0.0, "-", "libero_object", False, [50.0], [1.0]),
+        _record("strict_guarded", 0.6, "vla_cache", "libero_spatial", True, [30.0], [0.5], 0.6),
+        _record("strict_guarded", 0.6, "vla_cache", "libero_object", False, [30.0], [0.5], 0.6),
+        _record("strict_guarded", 0.6, "random", "libero_spatial", False, [20.0], [0.4], 0.6),
+        _record("strict_guarded", 0.6, "random", "libero_spatial", True, [20.0], [0.4], 0.6, error="Boom"),
+        _record("strict_guarded", 0.6, "random", "libero_object", True, [20.0], [0.4], 0.6),
+    ]
+    rows = {(r["policy"], r["ranker"]): r for r in tables.summarize(recs)}
+    van, cache, rnd = rows[("none", "-")], rows[("strict_guarded", "vla_cache")], rows[("strict_guarded", "random")]
+    assert van["success"] == {"libero_spatial": 100.0, "libero_object": 0.0} and van["accuracy"] == 50.0
+    assert van["latency_ms"] == 50.0 and van["frequency_hz"] == 20.0 and van["delta_latency_ms"] is None
+    assert rnd["success"]["libero_spatial"] == 50.0 and rnd["accuracy"] == 75.0 and rnd["errors"] == 1
+    assert rnd["delta_accuracy"] == 25.0 and cache["delta_accuracy"] == 0.0 and rnd["delta_latency_ms"] == -30.0
+    assert rnd["tflops"] == pytest.approx(0.8) and rnd["relative_flops"] == pytest.approx(0.4)
+    assert rnd["achieved_ratio"] == pytest.approx(0.6)
+    text = tables.markdown(tables.summarize(recs))
+    assert tables.TINY_WARNING in text and "wall clock" in text
+    lines = text.splitlines()
+    header = next(line for line in lines if line.startswith("| Method"))
+    assert header.split(" | ")[1:3] == ["Spatial", "Object"] and "Freq.(Hz)" in header
+    first_cells = [line.split("|")[1].strip() for line in lines if line.startswith("| ")]
+    assert first_cells == ["Method", "*Vanilla*", "Vanilla", "*KV cache reuse (strict_guarded), ratio = 60%*",
+                           "vla_cache", "random"]
+
+
+# ---- refusals ---------------------------------------------------------------------------------
+def test_refusals_before_anything_is_loaded(capsys):
+    with pytest.raises(JNDPatchError, match="needs an Action-JND estimator.*--estimator"):
+        check_config(RolloutConfig(rankers=["jnd"]))
+    check_config(RolloutConfig(policies=["none"], rankers=["jnd"]))  # vanilla needs no estimator
+    assert _script().main(["--suite", "libero_everything", "--ranker", "random"]) == 2
+    assert "unknown LIBERO suite 'libero_everything'" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="CUDA is present")
+def test_cuda_asked_for_but_absent():
+    with pytest.raises(JNDPatchError, match="CUDA"):
+        Rollout(RolloutConfig(device="cuda", rankers=["random"]))
+
+
+def test_estimator_for_another_model_is_refused_with_context(tmp_path):
+    est = tmp_path / "wide.safetensors"
+    jnd_patch.save_estimator(jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=128, reduction=8)), est)
+    rollout = Rollout(RolloutConfig(model="tiny-oft", estimator=str(est), out=tmp_path))
+    with pytest.raises(JNDPatchError, match=r"strict_guarded_0.6_jnd on --model tiny-oft with --estimator .*"
+                                            r"wide.safetensors: estimator does not fit this model"):
+        rollout.load("libero_spatial")
+
+
+def test_a_crash_and_a_ctrl_c_are_recorded_and_the_run_goes_on(tmp_path, monkeypatch):
+    rollout = Rollout(RolloutConfig(policies=["none"], out=tmp_path))
+    loaded = rollout.load("libero_spatial")
+    calls = iter([RuntimeError("simulator fell over"), KeyboardInterrupt()])
+
+    def failing(*args, **kwargs):
+        raise next(calls)
+
+    monkeypatch.setattr(loaded.policy, "predict", failing)
+    monkeypatch.setattr("jnd_patch.libero.run.time.sleep", lambda s: None)  # no second Ctrl-C
+    task, vanilla = FakeTask(), Setting("none", 0.0, "-")
+    rollout._episode(loaded, task, 0, vanilla, None)
+    rollout._episode(loaded, task, 1, vanilla, None)
+    recs = sorted(records.read_records(tmp_path), key=lambda r: r["trial"])
+    assert [r["success"] for r in recs] == [False, False] and task.closed == 2
+    assert recs[0]["error"].startswith("RuntimeError: simulator fell over")
+    assert recs[1]["error"].startswith("KeyboardInterrupt")
+
+    def ctrl_c(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(loaded.policy, "predict", ctrl_c)
+    monkeypatch.setattr("jnd_patch.libero.run.time.sleep", ctrl_c)  # the second Ctrl-C within 3 s
+    with pytest.raises(_StopRun):
+        rollout._episode(loaded, task, 2, vanilla, None)
+    assert len(records.read_records(tmp_path)) == 3
+
+
+def test_episode_result_defaults():
+    r = EpisodeResult()
+    assert (r.success, r.steps, r.queries) == (False, 0, [])
+
+
+# ---- one short real LIBERO episode, through the script --------------------------------------
+def test_real_libero_episode_through_the_script(tmp_path, capsys):
+    pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'jnd-patch[libero]')")
+    out, frames = tmp_path / "run", tmp_path / "frames"
+    argv = ["--model", "tiny", "--suite", "libero_spatial", "--task-ids", "0", "--trials", "1", "--max-steps", "3",
+            "--policy", "strict_guarded", "--ratio", "0.6", "--ranker", "vla_cache", "--out", str(out),
+            "--save-frames", str(frames), "--no-progress"]
+    script = _script()
+    assert script.main(argv) == 0
+    (rec,) = records.read_records(out)
+    assert rec["error"] is None and rec["steps"] == 3 and rec["queries"] == 3 and rec["ranker"] == "vla_cache"
+    assert rec["relative_flops"][0] == 1.0 and all(r < 1.0 for r in rec["relative_flops"][1:])
+    assert all(a > 0 for a in rec["achieved"][1:]) and rec["random_weights"]
+    gif = Path(rec["frames"])
+    assert gif.is_file() and gif.name.startswith("libero_spatial_task0_trial0_strict_guarded_0.6_vla_cache_")
+    md = (out / "results.md").read_text()
+    assert tables.TINY_WARNING in md and "| vla_cache |" in md
+    assert json.loads((out / "results.json").read_text())["rows"][0]["queries"] == 3
+    assert "Tiny random stand-in" in capsys.readouterr().out
+    lines = (out / "episodes.jsonl").read_text().count("\n")
+    assert script.main(argv) == 0  # resume: everything is recorded, nothing reruns
+    assert (out / "episodes.jsonl").read_text().count("\n") == lines
+    assert script.main(["--merge", "--out", str(out)]) == 0

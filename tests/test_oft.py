@@ -1,0 +1,276 @@
+"""OpenVLA-OFT on the tiny OFT-shaped model: layout, bidirectional attention, exact KV reuse."""
+
+import pytest
+import torch
+
+import jnd_patch
+from jnd_patch import EstimatorConfig, JNDEstimator, JNDPatchError, UnsupportedModelError, VisualLayout
+from jnd_patch.hooks import compat
+from jnd_patch.layout import resolve_model
+from jnd_patch.tiny import (
+    ACTION_SLOTS,
+    EMPTY_TOKEN,
+    TinyOFT,
+    TinyOpenVLA,
+    frames_to_pixel_values,
+    prompt_ids,
+    random_pixel_values,
+    random_proprio,
+    tiny_llama_config,
+)
+
+ATOL = 1e-5
+N_VIS = 512
+OFT_LAYOUT = VisualLayout(start=1, grid=(16, 16), views=2, text_start_offset=1, text_end_offset=57,
+                          action_slots=56, bidirectional=True, backbone="openvla_oft")
+
+
+@pytest.fixture(scope="module")
+def oft() -> TinyOFT:
+    return TinyOFT(seed=0)
+
+
+@pytest.fixture(scope="module")
+def est2() -> JNDEstimator:
+    torch.manual_seed(2)
+    return JNDEstimator(EstimatorConfig(dim=64, views=2, reduction=8, backbone="openvla_oft")).eval()
+
+
+@pytest.fixture(scope="module")
+def ids() -> torch.Tensor:
+    return prompt_ids(12, seed=1)
+
+
+@pytest.fixture(scope="module")
+def frames() -> list[torch.Tensor]:
+    return [random_pixel_values(seed, views=2) for seed in range(2)]
+
+
+@pytest.fixture(scope="module")
+def proprio() -> torch.Tensor:
+    return random_proprio(0)
+
+
+@pytest.fixture(scope="module")
+def vanilla(oft, ids, frames, proprio):
+    """Unpatched output for each frame."""
+    return [run(oft, ids, pv, proprio) for pv in frames]
+
+
+def run(model, ids, pv, proprio):
+    with torch.no_grad():
+        return model(ids, pv, proprio)
+
+
+def seq_len(ids: torch.Tensor) -> int:
+    return ids.shape[1] + 1 + N_VIS + 1 + ACTION_SLOTS + 1  # prompt, 29871, visual, proprio, slots, </s>
+
+
+def test_layout_is_recognised(oft, est2, ids, frames, proprio):
+    assert resolve_model(oft, None).layout == OFT_LAYOUT
+    with jnd_patch.apply(oft, est2, ratio=0.5) as handle:
+        assert handle.layout == OFT_LAYOUT
+    assert resolve_model(TinyOpenVLA(seed=0), None).layout.backbone == "openvla"  # not mistaken for OFT
+    # the layout describes the real sequence: slots are the zeroed embeddings, proprio right after the patches
+    with torch.no_grad():
+        embeds = oft.embed(torch.cat([ids, torch.full_like(ids[:, :1], EMPTY_TOKEN)], dim=1), frames[0], proprio)
+        prop = oft.proprio_projector(proprio[None])[0]
+    n = embeds.shape[1]
+    assert n == seq_len(ids)
+    slots = OFT_LAYOUT.action_positions(n)
+    assert slots.tolist() == list(range(n - 57, n - 1))
+    assert torch.all(embeds[0, slots] == 0)
+    assert embeds[0, -1].abs().sum() > 0 and embeds[0, OFT_LAYOUT.text_positions(n)].abs().sum(-1).min() > 0
+    assert torch.equal(embeds[0, OFT_LAYOUT.end], prop)
+
+
+def test_declared_layout_wins_and_is_checked(est2):
+    model = TinyOFT(seed=0)
+    model.jnd_layout = jnd_patch.VisualLayout(start=1, grid=(16, 16), views=2, text_end_offset=57,
+                                              action_slots=56, bidirectional=True, backbone="openvla_oft")
+    assert resolve_model(model, None).layout.text_start_offset == 0
+    model.jnd_layout = "oft"
+    with pytest.raises(UnsupportedModelError, match="jnd_layout is a str"):
+        jnd_patch.apply(model, est2)
+
+
+def test_bidirectional_attention_is_real(oft, ids, frames, proprio, vanilla):
+    """A late token changes early positions; the default causal mask would give other outputs."""
+    ids2 = ids.clone()
+    ids2[0, -1] = 4242
+    out2 = run(oft, ids2, frames[0], proprio)
+    early = slice(0, N_VIS + 2)  # BOS, visual, proprio
+    assert not torch.allclose(vanilla[0].last_hidden_state[0, early], out2.last_hidden_state[0, early], atol=1e-4)
+    with torch.no_grad():
+        full = torch.cat([ids, torch.full_like(ids[:, :1], EMPTY_TOKEN)], dim=1)
+        embeds = oft.embed(full, frames[0], proprio)
+        causal = oft.language_model.model(inputs_embeds=embeds, use_cache=False).last_hidden_state
+        explicit = oft.language_model.model(inputs_embeds=embeds, attention_mask=compat.full_attention_mask(embeds),
+                                            use_cache=False).last_hidden_state
+    assert torch.equal(explicit, vanilla[0].last_hidden_state)
+    assert not torch.allclose(causal[0, 0], explicit[0, 0], atol=1e-3)
+
+
+def test_eager_attention_reads_the_mask_the_same_way(ids, frames, proprio, vanilla):
+    eager = TinyOFT(config=tiny_llama_config(attn="eager"), seed=0)
+    out = run(eager, ids, frames[0], proprio)
+    assert torch.allclose(out.last_hidden_state, vanilla[0].last_hidden_state, atol=ATOL)
+
+
+def test_action_chunk_shapes_and_gradients(oft, ids, frames, proprio, vanilla):
+    chunk = oft.action_chunk(ids, frames[0], proprio)
+    assert chunk.shape == (1, 8, 7) and chunk.requires_grad
+    chunk.square().sum().backward()
+    assert oft.projector.fc1.weight.grad.abs().sum() > 0
+    assert oft.proprio_projector.fc1.weight.grad.abs().sum() > 0
+    oft.zero_grad(set_to_none=True)
+    actions = oft.predict_action(ids, frames[0], proprio)
+    assert actions.shape == (8, 7) and actions.dtype.name == "float64"
+    assert torch.allclose(torch.from_numpy(actions), vanilla[0].actions[0].double())
+    assert not torch.allclose(vanilla[0].actions, vanilla[1].actions, atol=1e-4)  # the frame matters
+
+
+def test_projector_hook_perturbs_the_visual_tokens(oft, ids, frames, proprio, vanilla):
+    """Estimator training perturbs ``projector``'s output with a forward hook; it must reach the actions."""
+    hook = oft.projector.register_forward_hook(lambda m, a, out: out + 0.5 * torch.randn_like(out))
+    try:
+        out = run(oft, ids, frames[0], proprio)
+    finally:
+        hook.remove()
+    assert not torch.allclose(out.actions, vanilla[0].actions, atol=1e-4)
+
+
+def test_ratio_zero_is_bit_identical(oft, est2, ids, frames, proprio, vanilla):
+    with jnd_patch.apply(oft, est2, policy="strict_guarded", ratio=0.0) as handle:
+        for pv, ref in zip(frames, vanilla, strict=True):
+            out = run(oft, ids, pv, proprio)
+            assert torch.equal(out.actions, ref.actions)
+            assert torch.equal(out.last_hidden_state, ref.last_hidden_state)
+            assert sum(handle.last_step.reused.values()) == 0
+
+
+@pytest.mark.parametrize("policy", ["soft", "strict_guarded"])
+@pytest.mark.parametrize("ratio", [0.3, 0.6, 0.8])
+@pytest.mark.parametrize("ranker", ["random", "vla_cache", "jnd"])
+def test_unchanged_frame_equals_unpatched(oft, est2, ids, frames, proprio, vanilla, policy, ratio, ranker):
+    with jnd_patch.apply(oft, est2, policy=policy, ratio=ratio, ranker=ranker) as handle:
+        run(oft, ids, frames[0], proprio)  # full step, records the stale state
+        out = run(oft, ids, frames[0], proprio)  # same frame, prompt and proprio: stale KV == fresh KV
+        step = handle.last_step
+    deepest = step.reused[max(step.reused)]
+    assert deepest > 0
+    if policy == "strict_guarded":
+        assert deepest == round(ratio * N_VIS)
+        assert step.selected.unique().numel() == deepest
+    else:
+        assert deepest <= min(step.candidates, round(ratio * N_VIS))
+    assert 0 <= int(step.selected.min()) and int(step.selected.max()) < N_VIS  # never proprio or a slot
+    assert step.relative_flops < 1.0
+    assert torch.allclose(out.actions, vanilla[0].actions, atol=ATOL)
+    assert torch.allclose(out.last_hidden_state, vanilla[0].last_hidden_state, atol=ATOL)
+
+
+def test_bidirectional_attention_kept_under_reuse(oft, est2, ids, frames, proprio):
+    """Under reuse a late token still changes the BOS output, and the output is the unpatched one."""
+    ids2 = ids.clone()
+    ids2[0, -1] = 4242
+    outs = []
+    for prompt in (ids, ids2):
+        ref = run(oft, prompt, frames[0], proprio)
+        with jnd_patch.apply(oft, est2, ratio=0.6) as handle:
+            run(oft, prompt, frames[0], proprio)
+            out = run(oft, prompt, frames[0], proprio)
+            assert max(handle.last_step.reused.values()) == round(0.6 * N_VIS)
+        assert torch.allclose(out.last_hidden_state, ref.last_hidden_state, atol=ATOL)
+        outs.append(out.last_hidden_state[0, 0])
+    assert not torch.allclose(outs[0], outs[1], atol=1e-4)
+
+
+def test_proprio_token_is_recomputed(oft, est2, ids, frames, proprio):
+    """Same frame, new proprio: the proprio position's output follows the new state, not the stale one."""
+    pos = OFT_LAYOUT.end
+    with jnd_patch.apply(oft, est2, ratio=0.8) as handle:
+        first = run(oft, ids, frames[0], proprio)
+        second = run(oft, ids, frames[0], random_proprio(5))
+        assert max(handle.last_step.reused.values()) == round(0.8 * N_VIS)
+        selected = handle.last_step.selected
+    assert not torch.allclose(first.last_hidden_state[0, pos], second.last_hidden_state[0, pos], atol=1e-4)
+    # reused visual positions carry the previous step's output; the slots are recomputed
+    assert torch.equal(second.last_hidden_state[0, 1 + selected], first.last_hidden_state[0, 1 + selected])
+    slots = OFT_LAYOUT.action_positions(first.last_hidden_state.shape[1])
+    assert not torch.allclose(first.last_hidden_state[0, slots], second.last_hidden_state[0, slots], atol=1e-4)
+
+
+def test_changed_frame_gives_a_different_chunk(oft, est2, ids, frames, proprio, vanilla):
+    rgb = torch.rand(2, 3, 224, 224, generator=torch.Generator().manual_seed(3))
+    moved = rgb.clone()
+    moved[0, :, :112] = torch.rand(3, 112, 224, generator=torch.Generator().manual_seed(4))
+    pv, pv_moved = frames_to_pixel_values(rgb), frames_to_pixel_values(moved)
+    ref = run(oft, ids, pv_moved, proprio)
+    with jnd_patch.apply(oft, est2, policy="strict_guarded", ratio=0.8) as handle:
+        run(oft, ids, pv, proprio)
+        out = run(oft, ids, pv_moved, proprio)
+        step = handle.last_step
+    assert step.reused[max(step.reused)] == round(0.8 * N_VIS)
+    assert step.candidates > 0  # the wrist view and the lower half of the primary view are unchanged
+    assert not torch.allclose(out.actions, ref.actions, atol=1e-4)  # stale K/V of the old frame were used
+    assert not torch.allclose(ref.actions, run(oft, ids, pv, proprio).actions, atol=1e-4)
+
+
+def test_estimator_must_fit_the_oft_model(oft):
+    single = JNDEstimator(EstimatorConfig(dim=64, reduction=8, backbone="openvla_oft"))
+    with pytest.raises(JNDPatchError, match="1 view"):
+        jnd_patch.apply(oft, single)
+    other = JNDEstimator(EstimatorConfig(dim=64, views=2, reduction=8, backbone="openvla"))
+    with pytest.raises(JNDPatchError, match="backbone 'openvla'"):
+        jnd_patch.apply(oft, other)
+
+
+def test_remove_gives_the_original_back(oft, est2, ids, frames, proprio, vanilla):
+    handle = jnd_patch.apply(oft, est2, ratio=0.8)
+    run(oft, ids, frames[0], proprio)
+    run(oft, ids, frames[1], proprio)
+    handle.remove()
+    assert not any("forward" in m.__dict__ for m in oft.modules())
+    assert torch.equal(run(oft, ids, frames[1], proprio).actions, vanilla[1].actions)
+
+
+# ---- budgeted pruning on the fixed-offset read-out model ----------------------------------------------
+
+
+def test_pruning_keeps_the_fixed_offset_readout(oft, ids, frames, proprio):
+    """OFT reads actions at fixed offsets: shapes unchanged, ratio 0 identical, pruned rows exact zeros."""
+    base = oft(ids, frames[0], proprio)
+    with jnd_patch.apply(oft, policy="budgeted", ratio=0.0, ranker="random"):
+        assert torch.equal(oft(ids, frames[0], proprio).actions, base.actions)
+    with jnd_patch.apply(oft, policy="budgeted", ratio=0.5, ranker="random") as handle:
+        oft(ids, frames[0], proprio)
+        out = oft(ids, frames[1], proprio)
+        step = handle.last_step
+    assert out.actions.shape == base.actions.shape and bool(torch.isfinite(out.actions).all())
+    assert step.pruned == N_VIS // 2 and bool((step.selected < N_VIS).all())  # never the proprio token
+    rows = out.last_hidden_state[0]
+    assert bool((rows[1 + step.selected] == 0).all())
+    kept = torch.ones(rows.shape[0], dtype=torch.bool)
+    kept[1 + step.selected] = False
+    assert bool((rows[kept].abs().sum(-1) > 0).all())
+
+
+@pytest.mark.parametrize("views", [None, (0,)])
+def test_pruned_oft_equals_masked_reference(oft, ids, frames, proprio, est2, views):
+    """Bidirectional attention with the pruned keys hidden from layer 1 (scaled 3) on."""
+    from reference import hide_keys
+
+    eager = TinyOFT(config=tiny_llama_config(attn="eager"), seed=0)
+    eager.load_state_dict(oft.state_dict())
+    est = est2 if views is None else JNDEstimator(EstimatorConfig(dim=64, views=1, reduction=8, backbone="openvla_oft"))
+    with jnd_patch.apply(oft, est, policy="budgeted", ratio=0.75, compress_views=views) as handle:
+        oft(ids, frames[0], proprio)
+        out = oft(ids, frames[1], proprio)
+        pruned = handle.last_step.selected
+    assert pruned.numel() == round(0.75 * (N_VIS if views is None else 256))
+    if views == (0,):
+        assert bool((pruned < 256).all())  # the wrist view is left untouched
+    with torch.no_grad(), hide_keys(eager.language_model.model, pruned, prune_layer=1, start=1, causal=False):
+        ref = eager(ids, frames[1], proprio)
+    assert torch.allclose(out.actions, ref.actions, atol=ATOL)
