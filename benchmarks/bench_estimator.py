@@ -1,9 +1,11 @@
 """Train an Action-JND estimator for a tiny model on CPU, then measure how well it ranks tokens.
 
-1. Episodes: synthetic moving-object episodes (``jnd_patch.tiny.moving_object_frames``; each
-   episode its own scene, object speed and instruction), written to observation shards; or
-   ``--data DIR``: shards collected in LIBERO (``python -m jnd_patch.estimators.collect``).
-   The last ``--eval-episodes`` episodes are held out.
+1. Episodes: by default real LIBERO frames, collected here by rolling out the (vanilla) tiny
+   policy with ``jnd_patch.estimators.collect`` (``--suite``, tasks 0..``--tasks``-1,
+   ``--trials`` initial states each, ``--max-steps`` queries per episode); ``--source
+   synthetic`` (also the fallback when the simulator is not installed): moving-object episodes
+   of ``jnd_patch.tiny.moving_object_frames``; ``--data DIR``: shards collected before. The last
+   ``--eval-episodes`` episodes are held out (other tasks / initial states than training).
 2. Training: ``jnd_patch.estimators.train.train`` on the training episodes (paper objective,
    lambda_act = 1, lambda_mag = 0.01 for OpenVLA; 3e-4 / 5e-4 per view for OFT).
 3. Evaluation on held-out consecutive frame pairs (``handle.reset()`` per episode, then every
@@ -33,8 +35,9 @@ import numpy as np
 import torch
 
 import jnd_patch
+from jnd_patch.estimators.collect import collect
 from jnd_patch.estimators.data import ObservationSample, ShardDataset, ShardWriter, episodes
-from jnd_patch.estimators.objective import Objective, discrete_action_kl
+from jnd_patch.estimators.objective import ActionResponse, Objective, discrete_action_kl
 from jnd_patch.estimators.train import TrainConfig, tiny_target, train
 from jnd_patch.tiny import moving_object_frames
 
@@ -61,6 +64,27 @@ def synthetic_episodes(n: int, steps: int, views: int, seed: int) -> list[list[O
             eps.append(ObservationSample(frames, INSTRUCTIONS[ep % len(INSTRUCTIONS)], proprio, ep, t))
         out.append(eps)
     return out
+
+
+def libero_episodes(policy_name: str, suite: str, tasks: int, trials: int, max_steps: int, out: Path, seed: int):
+    """Roll out the vanilla policy in LIBERO and read the collected episodes back."""
+    from jnd_patch.adapters import load_policy
+    from jnd_patch.libero import load_tasks
+
+    policy = load_policy(policy_name, seed=seed)
+    summary = collect(policy, load_tasks(suite, list(range(tasks))), list(range(trials)), out, max_steps=max_steps)
+    print(f"collected {summary['observations']} LIBERO observations in {summary['seconds']:.0f} s")
+    return episodes(ShardDataset(out, shuffle=False))
+
+
+def simulator_available() -> bool:
+    try:
+        from jnd_patch.libero.env import import_libero
+
+        import_libero()
+    except jnd_patch.JNDPatchError:
+        return False
+    return True
 
 
 def write(eps: list[list[ObservationSample]], out: Path, description: dict) -> Path:
@@ -114,6 +138,33 @@ def evaluate(target, held_out, estimators, settings, rankers) -> list[dict]:
     return rows
 
 
+def perturbation_check(target, held_out, estimator, objective: Objective, fraction: float = 0.25,
+                       seed: int = 0) -> dict[str, float]:
+    """Does the score rank what it was trained on? D_act when Gaussian noise (per-token norm = the
+    mean token norm) hits only the ``fraction`` of tokens with the highest / lowest abs score, or a
+    random ``fraction`` (same noise)."""
+    g = torch.Generator().manual_seed(seed)
+    out: dict[str, list[float]] = {"highest score": [], "random": [], "lowest score": []}
+    for e in held_out:
+        for s in e:
+            resp = ActionResponse(target.model, target.inputs(s))
+            resp.run_clean()
+            f = resp.features.float()
+            n = f.shape[1]
+            k = max(1, round(fraction * n))
+            noise = torch.randn(f.shape, generator=g)
+            noise = noise / noise.norm(dim=-1, keepdim=True) * f.norm(dim=-1).mean()
+            order = torch.argsort(estimator.scores(f, kind="abs")[0], descending=True)
+            groups = {"highest score": order[:k], "random": torch.randperm(n, generator=g)[:k],
+                      "lowest score": order[-k:]}
+            with torch.no_grad():
+                for name, idx in groups.items():
+                    add = torch.zeros_like(f)
+                    add[:, idx] = noise[:, idx]
+                    out[name].append(float(resp.distance(resp.run_perturbed(add), objective)))
+    return {k: statistics.mean(v) for k, v in out.items()}
+
+
 def table(rows: list[dict]) -> str:
     metrics = [k for k in ("agree", "KL", "L1") if k in rows[0]]
     head = "| setting | ranker | pairs | compressed | rel. FLOPs | " + " | ".join(
@@ -129,11 +180,17 @@ def table(rows: list[dict]) -> str:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--policy", choices=("tiny", "tiny-oft"), default="tiny")
-    p.add_argument("--data", help="observation shards (e.g. from jnd_patch.estimators.collect) instead of synthetic")
-    p.add_argument("--train-episodes", type=int, default=16)
-    p.add_argument("--eval-episodes", type=int, default=4)
+    p.add_argument("--source", choices=("auto", "libero", "synthetic"), default="auto",
+                   help="auto: LIBERO if the simulator is installed, else synthetic")
+    p.add_argument("--data", help="observation shards collected before (overrides --source)")
+    p.add_argument("--suite", default="libero_spatial")
+    p.add_argument("--tasks", type=int, default=6, help="LIBERO: tasks 0..n-1")
+    p.add_argument("--trials", type=int, default=2, help="LIBERO: initial states per task")
+    p.add_argument("--max-steps", type=int, default=24, help="LIBERO: policy steps per episode")
+    p.add_argument("--train-episodes", type=int, default=16, help="synthetic episodes for training")
+    p.add_argument("--eval-episodes", type=int, default=3)
     p.add_argument("--steps-per-episode", type=int, default=16, help="synthetic episodes only")
-    p.add_argument("--eval-steps", type=int, default=10, help="frames per held-out episode")
+    p.add_argument("--eval-steps", type=int, default=12, help="frames per held-out episode")
     p.add_argument("--train-steps", type=int, default=100)
     p.add_argument("--batch-size", type=int, default=2)
     p.add_argument("--lr", type=float, default=3e-4)
@@ -147,13 +204,21 @@ def main() -> None:
     target = tiny_target(args.policy, seed=args.seed)
     views = target.views
     work = Path(tempfile.mkdtemp(prefix="bench_estimator_"))
+    source_kind = args.source
+    if source_kind == "auto":
+        source_kind = "libero" if simulator_available() else "synthetic"
     if args.data:
         all_eps = episodes(ShardDataset(args.data, shuffle=False))
         source = f"shards {args.data}"
+    elif source_kind == "libero":
+        all_eps = libero_episodes(args.policy, args.suite, args.tasks, args.trials, args.max_steps, work / "libero",
+                                  args.seed)
+        source = (f"LIBERO {args.suite} tasks 0-{args.tasks - 1} x {args.trials} trials, {args.max_steps} steps, "
+                  f"rolled out by the vanilla {args.policy} policy")
     else:
         n = args.train_episodes + args.eval_episodes
         all_eps = synthetic_episodes(n, args.steps_per_episode, views, args.seed)
-        source = "synthetic moving-object episodes (jnd_patch.tiny.moving_object_frames)"
+        source = "synthetic moving-object episodes (jnd_patch.tiny.moving_object_frames; no LIBERO simulator)"
     if len(all_eps) <= args.eval_episodes:
         raise SystemExit(f"{len(all_eps)} episodes: need more than --eval-episodes {args.eval_episodes}")
     train_eps, held_out = all_eps[: -args.eval_episodes], [e[: args.eval_steps] for e in all_eps[-args.eval_episodes:]]
@@ -183,7 +248,14 @@ def main() -> None:
           f"{avg(last, 'M'):.3f}, rel score {avg(first, 'score_rel'):.3f} -> {avg(last, 'score_rel'):.3f}")
     t0 = time.perf_counter()
     rows = evaluate(target, held_out, {"trained": trained.eval(), "untrained": untrained.eval()}, SETTINGS, RANKERS)
+    checks = {name: perturbation_check(target, held_out, est, config.objective, seed=args.seed)
+              for name, est in (("trained", trained), ("untrained", untrained))}
     print(f"evaluation: {time.perf_counter() - t0:.0f} s\n")
+    print("what the estimator was trained for: D_act on held-out frames when noise of the mean token norm hits only "
+          "the quarter of tokens with the highest / a random / the lowest abs score")
+    for name, c in checks.items():
+        print(f"  {name:9s} estimator: " + ", ".join(f"{k} {v:.5f}" for k, v in c.items()))
+    print()
     print(f"{args.policy} (random weights), deviation from the unpatched model on held-out frame pairs "
           f"(mean ± sd over pairs):\n")
     print(table(rows))

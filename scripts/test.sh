@@ -7,8 +7,8 @@ for tf in 4.40.1 5.27.1; do
   venv=".venv-tf$tf"
   [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
   "$venv/bin/pip" install -q --disable-pip-version-check torch==2.13.0
-  "$venv/bin/pip" install -q --disable-pip-version-check -e ".[dev]" "transformers==$tf"
+  "$venv/bin/pip" install -q --disable-pip-version-check -e ".[dev,viz,libero,train]" "transformers==$tf"
   echo "== transformers $tf =="
   "$venv/bin/python" -m ruff check jnd_patch tests examples benchmarks
-  "$venv/bin/python" -m pytest -q -p no:cacheprovider tests
+  MUJOCO_GL=egl "$venv/bin/python" -m pytest -q -p no:cacheprovider tests
 done

@@ -24,6 +24,7 @@ from jnd_patch.libero.run import (
     Setting,
     _StopRun,
     check_config,
+    expand,
     run_episode,
 )
 
@@ -274,6 +275,15 @@ def test_estimator_for_another_model_is_refused_with_context(tmp_path):
         rollout.load("libero_spatial")
 
 
+def test_matching_estimator_is_used_and_unknown_checkpoints_are_refused(tmp_path):
+    est = tmp_path / "tiny.safetensors"
+    jnd_patch.save_estimator(jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=64, reduction=8)), est)
+    loaded = Rollout(RolloutConfig(model="tiny", estimator=str(est), out=tmp_path)).load("libero_spatial")
+    assert isinstance(loaded.estimator, jnd_patch.JNDEstimator) and loaded.random_weights
+    with pytest.raises(JNDPatchError, match="unknown policy 'someone/not-a-vla'"):
+        Rollout(RolloutConfig(model="someone/not-a-vla", rankers=["random"])).load("libero_spatial")
+
+
 def test_a_crash_and_a_ctrl_c_are_recorded_and_the_run_goes_on(tmp_path, monkeypatch):
     rollout = Rollout(RolloutConfig(policies=["none"], out=tmp_path))
     loaded = rollout.load("libero_spatial")
@@ -302,9 +312,14 @@ def test_a_crash_and_a_ctrl_c_are_recorded_and_the_run_goes_on(tmp_path, monkeyp
     assert len(records.read_records(tmp_path)) == 3
 
 
-def test_episode_result_defaults():
-    r = EpisodeResult()
-    assert (r.success, r.steps, r.queries) == (False, 0, [])
+def test_settings_sweep_and_suite_templates():
+    cfg = RolloutConfig(policies=["strict_guarded", "none"], ratios=[0.3, 0.6], rankers=["jnd", "random"])
+    labels = [s.label for s in cfg.settings()]
+    assert labels == ["vanilla", "strict_guarded_0.3_jnd", "strict_guarded_0.3_random", "strict_guarded_0.6_jnd",
+                      "strict_guarded_0.6_random"]
+    assert expand("openvla/openvla-7b-finetuned-{suite}", "libero_10") == "openvla/openvla-7b-finetuned-libero-10"
+    assert expand(None, "libero_10") is None and expand("tiny", "libero_goal") == "tiny"
+    assert EpisodeResult().queries == [] and not EpisodeResult().success
 
 
 # ---- one short real LIBERO episode, through the script --------------------------------------

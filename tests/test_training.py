@@ -193,14 +193,17 @@ def test_cli_train_and_resume(shards, tmp_path, monkeypatch):
     monkeypatch.setattr(train_module, "tiny_target", lambda name, seed: small_target(seed))
     out = tmp_path / "cli.safetensors"
     common = ["--policy", "tiny", "--data", str(shards), "--out", str(out), "--batch-size", "1", "--cpu",
-              "--no-progress", "--reduction", "8", "--lambda-mag", "0.02"]
-    assert main([*common, "--steps", "1"]) == 0
+              "--no-progress", "--reduction", "8"]
+    assert main([*common, "--steps", "1", "--lambda-mag", "0.02", "--support", "vocab"]) == 0
     first = load_estimator(out)
     assert first.config.training["step"] == 1 and optimizer_path(out).is_file()
     assert first.config.training["objective"]["lambda_mag"] == [0.02]
+    assert first.config.training["objective"]["support"] == "vocab"
     assert main([*common, "--steps", "2", "--resume", str(out)]) == 0
     second = load_estimator(out)
     assert second.config.training["step"] == 2 and second.config.training["resumed_from"] == str(out)
+    assert second.config.training["objective"]["lambda_mag"] == [0.02]  # the checkpoint's objective carries over
+    assert second.config.training["objective"]["support"] == "vocab"
     assert not torch.equal(first.state_dict()["views.0.head.weight"], second.state_dict()["views.0.head.weight"])
     from safetensors import safe_open
 

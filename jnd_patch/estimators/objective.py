@@ -190,8 +190,12 @@ def with_empty_token(input_ids: torch.Tensor) -> torch.Tensor:
     return torch.cat([input_ids, torch.full_like(input_ids[:, :1], EMPTY_TOKEN)], dim=1)
 
 
-class _Responses:
-    """Clean response and the perturbed responses of one observation (discrete or continuous)."""
+class ActionResponse:
+    """The clean response of one observation, and its responses to perturbed visual tokens.
+
+    ``run_clean`` first (records the projected tokens in ``features``), then any number of
+    ``run_perturbed(add)`` + ``distance`` (D_act of the objective).
+    """
 
     def __init__(self, vla: nn.Module, inputs: PolicyInputs) -> None:
         self.vla, self.inputs = vla, inputs
@@ -258,7 +262,7 @@ def jnd_loss(vla: nn.Module, estimator: nn.Module, inputs: PolicyInputs, objecti
     views = tuple(range(cfg.views)) if views is None else tuple(views)
     if not views or not all(0 <= v < cfg.views for v in views):
         raise JNDPatchError(f"views {views} must be indices of the estimator's {cfg.views} view(s)")
-    resp = _Responses(vla, inputs)
+    resp = ActionResponse(vla, inputs)
     resp.run_clean()
     feats = resp.features.float()
     if feats.dim() != 3 or feats.shape[1:] != (cfg.num_tokens, cfg.dim):
@@ -287,6 +291,7 @@ def jnd_loss(vla: nn.Module, estimator: nn.Module, inputs: PolicyInputs, objecti
 
 __all__ = [
     "ACTION_TOKEN_END",
+    "ActionResponse",
     "ACTION_TOKEN_START",
     "LossTerms",
     "Objective",

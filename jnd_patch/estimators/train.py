@@ -308,13 +308,15 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=3e-4)
     p.add_argument("--weight-decay", type=float, default=0.0)
     p.add_argument("--grad-clip", type=float, default=1.0)
-    p.add_argument("--lambda-act", type=float, default=1.0)
+    # objective flags default to None: the paper's values for a new run, the checkpoint's on --resume
+    p.add_argument("--lambda-act", type=float, default=None, help="default 1.0")
     p.add_argument("--lambda-mag", type=float, nargs="+", default=None,
                    help="one value, or one per view (primary first); default 0.01 (OpenVLA) / 3e-4 5e-4 (OFT)")
-    p.add_argument("--lambda-p", type=float, default=1.0)
-    p.add_argument("--lambda-r", type=float, default=1.0)
-    p.add_argument("--lambda-g", type=float, default=1.0)
-    p.add_argument("--support", choices=("bins", "vocab"), default="bins", help="KL over the 256 bins or the vocab")
+    p.add_argument("--lambda-p", type=float, default=None, help="OFT translation weight, default 1.0")
+    p.add_argument("--lambda-r", type=float, default=None, help="OFT rotation weight, default 1.0")
+    p.add_argument("--lambda-g", type=float, default=None, help="OFT gripper weight, default 1.0")
+    p.add_argument("--support", choices=("bins", "vocab"), default=None,
+                   help="OpenVLA KL over the 256 action bins (default) or the whole vocabulary")
     p.add_argument("--views", type=int, nargs="+", default=None, help="train only these estimator views")
     p.add_argument("--reduction", type=int, default=16)
     p.add_argument("--n-spatial", type=int, default=2)
@@ -327,6 +329,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--cpu", action="store_true", help="train on CPU even if a GPU is present")
     p.add_argument("--no-progress", action="store_true")
     return p
+
+
+def _objective(args: argparse.Namespace, target: Target, previous: dict | None) -> Objective:
+    """Flags given override the checkpoint's objective (on resume) or the paper's defaults."""
+    mag = (3e-4, 5e-4)[: target.views] if is_continuous(target.model) else (0.01,)
+    base = dict(previous) if previous else {"lambda_mag": mag}
+    flags = {"lambda_act": args.lambda_act, "lambda_mag": args.lambda_mag, "lambda_p": args.lambda_p,
+             "lambda_r": args.lambda_r, "lambda_g": args.lambda_g, "support": args.support}
+    base.update({k: v for k, v in flags.items() if v is not None})
+    base["lambda_mag"] = tuple(base["lambda_mag"])
+    return Objective(**base)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -347,9 +360,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     else:
         estimator = JNDEstimator(target.estimator_config(reduction=args.reduction, n_spatial=args.n_spatial,
                                                          n_mixing=args.n_mixing, bound=args.bound))
-    mag = args.lambda_mag or ([3e-4, 5e-4][: target.views] if is_continuous(target.model) else [0.01])
-    objective = Objective(lambda_act=args.lambda_act, lambda_mag=tuple(mag), support=args.support,
-                          lambda_p=args.lambda_p, lambda_r=args.lambda_r, lambda_g=args.lambda_g)
+    objective = _objective(args, target, estimator.config.training.get("objective") if args.resume else None)
     config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
                          grad_clip=args.grad_clip, objective=objective,
                          views=tuple(args.views) if args.views else None, log_every=args.log_every,

@@ -7,7 +7,8 @@ JPEG round trip, Lanczos resize to 224, 90 % area center crop) and the gripper p
 The reference pipeline uses TensorFlow (``tf.image.encode_jpeg`` quality 95, ``resize`` lanczos3
 with antialias, ``crop_and_resize`` bilinear). Here JPEG and Lanczos go through PIL (same codec
 and quality, same Lanczos-3 antialiased kernel; pixel values can differ by a few levels), and the
-crop reimplements ``crop_and_resize`` + ``convert_image_dtype`` exactly.
+crop reimplements ``crop_and_resize`` + ``convert_image_dtype`` exactly. Pillow is imported only
+when an image is processed.
 """
 
 from __future__ import annotations
@@ -18,7 +19,6 @@ import random
 from dataclasses import dataclass
 
 import numpy as np
-from PIL import Image
 
 from ..errors import JNDPatchError
 
@@ -88,6 +88,8 @@ def rotate_180(img: np.ndarray) -> np.ndarray:
 
 def jpeg_round_trip(img: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
     """Encode and decode as JPEG, as the RLDS dataset builder did for the training images."""
+    from PIL import Image  # Pillow comes with the ``libero`` extra
+
     buf = io.BytesIO()
     Image.fromarray(_check_image(img)).save(buf, format="JPEG", quality=quality)
     buf.seek(0)
@@ -95,6 +97,8 @@ def jpeg_round_trip(img: np.ndarray, quality: int = JPEG_QUALITY) -> np.ndarray:
 
 
 def resize_lanczos(img: np.ndarray, size: int = MODEL_RESOLUTION) -> np.ndarray:
+    from PIL import Image
+
     if img.shape[:2] == (size, size):
         return img
     return np.asarray(Image.fromarray(_check_image(img)).resize((size, size), Image.Resampling.LANCZOS))

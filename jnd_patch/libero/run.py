@@ -21,10 +21,13 @@ from typing import Any
 import numpy as np
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from ..adapters import TINY, Policy, load_policy
 from ..adapters import resolve_device as check_device
 from ..errors import JNDPatchError
+from ..estimators import load_estimator
+from ..patch import apply
 from . import protocol
 from .env import LiberoTask, load_tasks
 from .metrics import TIMING_NAMES, QueryStats, QueryTimer, query_stats
@@ -61,8 +64,11 @@ def _device_of(model: nn.Module) -> torch.device:
 def run_episode(policy: Policy, task: LiberoTask, trial: int, *, handle: Any = None, max_steps: int | None = None,
                 on_query: Callable[[Observation], None] | None = None, recorder: Any = None,
                 timer: QueryTimer | None = None, result: EpisodeResult | None = None) -> EpisodeResult:
-    """Roll out trial ``trial`` of ``task`` (a :class:`~jnd_patch.libero.env.LiberoTask`, whose
-    environment is created once and reused) exactly as the public evaluation does.
+    """Roll out trial ``trial`` of ``task`` exactly as the public evaluation does.
+
+    ``task`` is a :class:`~jnd_patch.libero.env.LiberoTask` (from ``load_tasks``; its environment
+    is created once and reused by every trial); any object with ``instruction``, ``max_steps``,
+    ``reset(trial) -> obs`` and ``env()`` works (the tests use a scripted stand-in).
 
     Reset, ``set_init_state(init_states[trial])``, 10 no-op steps, then up to ``max_steps``
     (default: the suite's limit) policy steps; a new query whenever the action chunk is used
@@ -208,7 +214,7 @@ class _StopRun(Exception):
 
 
 class Rollout:
-    """One run of the driver (see :func:`run`)."""
+    """One run of the driver (see :func:`run_rollouts`)."""
 
     def __init__(self, cfg: RolloutConfig, loader: Callable[..., Policy] = default_loader) -> None:
         check_config(cfg)
@@ -244,12 +250,10 @@ class Rollout:
         estimator = None
         est_path = expand(self.cfg.estimator, suite)
         if est_path and any(s.policy != VANILLA for s in self.cfg.settings()):
-            from ..estimators import load_estimator
-
             estimator = load_estimator(est_path, device=self.device)
         self._preflight(name, policy, estimator, est_path)
         loaded = _Loaded(name, policy, estimator, QueryTimer(_device_of(policy.model)), is_random_stand_in(name))
-        self._warm_up(loaded, suite)
+        self._warm_up(loaded)
         self.loaded = loaded
         self._say(f"model {name}: {policy.family}, {policy.views} view(s), chunk {policy.chunk}, "
                   f"{self.device} {_dtype_name(policy)}; latency by "
@@ -260,8 +264,6 @@ class Rollout:
 
     def _preflight(self, name: str, policy: Policy, estimator: Any, est_path: str | None) -> None:
         """Apply and remove every setting once, so a bad setting fails now, not after hours."""
-        from ..patch import apply
-
         for s in self.cfg.settings():
             if s.policy == VANILLA:
                 continue
@@ -274,21 +276,17 @@ class Rollout:
                     + f": {exc}"
                 ) from exc
 
-    def _warm_up(self, loaded: _Loaded, suite: str) -> None:
+    def _warm_up(self, loaded: _Loaded) -> None:
         """One untimed query (lazy initialisation, CUDA kernels) before anything is measured."""
         p = loaded.policy
         blank = [np.full((protocol.MODEL_RESOLUTION, protocol.MODEL_RESOLUTION, 3), 127, np.uint8)] * p.views
         p.predict(blank, "warm up", np.zeros(8) if p.uses_proprio else None)
 
     def _say(self, text: str) -> None:
-        from tqdm import tqdm
-
         tqdm.write(text)
 
     # ---- the loop -----------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
-        from tqdm import tqdm
-
         cfg = self.cfg
         tasks = {s: load_tasks(s, cfg.task_ids) for s in cfg.suites}
         for s, ts in tasks.items():
@@ -304,6 +302,7 @@ class Rollout:
                   f"({len(mine) * len(cfg.settings()) - len(todo)} already recorded in {self.out}); "
                   f"records -> {self.path}")
         bar = tqdm(total=len(todo), unit="episode", disable=not cfg.progress, dynamic_ncols=True)
+        stopped = False
         try:
             for task in dict.fromkeys(t for t, _, _ in todo):
                 loaded = self.load(task.suite)
@@ -317,13 +316,18 @@ class Rollout:
                                                 f"({100 * self.succeeded / self.finished:.1f}%)")
                 task.close()
         except _StopRun:
-            self._say("stopped by a second Ctrl-C; every finished episode is recorded, rerun to resume")
+            stopped = True
         finally:
             bar.close()
             for ts in tasks.values():
                 for t in ts:
                     t.close()
-        return self.report()
+        rows = self.report()
+        if stopped:
+            self._say("stopped by a second Ctrl-C; every finished episode is recorded. Rerun the command to resume "
+                      "(with --retry-errors to rerun the interrupted episode too)")
+            raise KeyboardInterrupt
+        return rows
 
     def _needed(self, done: dict[str, dict], task: LiberoTask, trial: int, s: Setting) -> bool:
         rec = done.get(self._key(task, trial, s))
@@ -338,8 +342,6 @@ class Rollout:
         if s.policy == VANILLA:
             yield None
             return
-        from ..patch import apply
-
         handle = apply(loaded.policy.model, loaded.estimator, policy=s.policy, ratio=s.ratio, ranker=s.ranker,
                        layout=loaded.policy.layout, seed=self.cfg.seed)
         try:
@@ -367,9 +369,12 @@ class Rollout:
                       f"{type(exc).__name__}: {exc}")
         frames = None
         if recorder is not None and len(recorder):
-            outcome = "success" if result.success else "failure"
+            outcome = "success" if result.success and error is None else "failure"
             name = f"{task.suite}_task{task.task_id}_trial{trial}_{s.policy}_{s.ratio:g}_{s.ranker}_{outcome}"
-            frames = str(recorder.finish(name))
+            try:
+                frames = str(recorder.finish(name))
+            except Exception as exc:  # pictures are a by-product: the episode's record must still be written
+                self._say(f"--save-frames: {name} not written: {type(exc).__name__}: {exc}")
         self._record(loaded, task, trial, s, result, error, frames, time.perf_counter() - t0)
         if interrupted:
             self._wait_for_second_interrupt(task, trial)
@@ -418,7 +423,10 @@ class Rollout:
 
 
 def run_rollouts(cfg: RolloutConfig, loader: Callable[..., Policy] = default_loader) -> list[dict[str, Any]]:
-    """Run (or resume) the rollouts of ``cfg``; returns the table rows of everything in ``cfg.out``."""
+    """Run (or resume) the rollouts of ``cfg``; returns the table rows of everything in ``cfg.out``.
+
+    Raises ``KeyboardInterrupt`` after writing the tables when stopped by a second Ctrl-C.
+    """
     protocol.set_seed(cfg.seed)
     return Rollout(cfg, loader).run()
 

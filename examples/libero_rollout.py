@@ -1,0 +1,90 @@
+"""Roll out OpenVLA / OpenVLA-OFT (or their tiny random stand-ins) on LIBERO, patched or not,
+and report the paper's metrics (Tables I-III): success per suite and mean, FLOPs, relative
+FLOPs, query latency, control frequency, achieved reuse / prune ratio.
+
+    # main job: tiny random model on CPU, a short real rollout, vanilla vs KV reuse at 0.6
+    python examples/libero_rollout.py --model tiny --task-ids 0 --trials 1 --max-steps 30 \\
+        --policy none strict_guarded --ratio 0.6 --ranker vla_cache random
+
+    # a paper table row block on GPUs: 4 suites x 500 episodes, one shard per GPU, then merge
+    accelerate launch --num_processes 8 examples/libero_rollout.py \\
+        --model openvla/openvla-7b-finetuned-{suite} --estimator est/openvla-{suite}.safetensors \\
+        --suite libero_spatial libero_object libero_goal libero_10 --policy none strict_guarded \\
+        --ratio 0.3 0.6 0.8 --ranker jnd vla_cache random --out out/table1
+    python examples/libero_rollout.py --merge --out out/table1
+
+Per-episode records are appended to OUT/episodes*.jsonl as episodes finish; rerunning the same
+command resumes. A crashed episode is recorded as failed with its error and the run goes on;
+Ctrl-C records the current episode as failed (interrupted), a second Ctrl-C within 3 s stops.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from jnd_patch.errors import JNDPatchError
+from jnd_patch.libero import protocol
+from jnd_patch.libero.records import parse_shard
+from jnd_patch.libero.run import RolloutConfig, merge_results, run_rollouts
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--model", default="tiny",
+                    help="tiny | tiny-oft | hub id | local path; '{suite}' expands to e.g. libero-spatial")
+    ap.add_argument("--suite", nargs="+", default=["libero_spatial"], help=f"one or more of {sorted(protocol.SUITES)}")
+    ap.add_argument("--task-ids", nargs="+", type=int, default=None, help="task indices (default: all)")
+    ap.add_argument("--trials", type=int, default=protocol.TRIALS_PER_TASK, help="trials per task (initial states)")
+    ap.add_argument("--policy", nargs="+", default=["strict_guarded"],
+                    help="none (vanilla) | soft | strict_guarded | budgeted; several to compare")
+    ap.add_argument("--ratio", "--ratios", dest="ratios", nargs="+", type=float, default=[0.6],
+                    help="reuse / prune ratio(s); one row per ratio and ranker")
+    ap.add_argument("--ranker", nargs="+", default=["jnd"],
+                    help="jnd (needs --estimator) | random | vla_cache | ... ; several to sweep")
+    ap.add_argument("--estimator", default=None, help="estimator .safetensors; '{suite}' expands as in --model")
+    ap.add_argument("--seed", type=int, default=protocol.EVAL_SEED)
+    ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
+    ap.add_argument("--dtype", default="auto", help="auto (bfloat16 on GPU, float32 on CPU) | float32 | bfloat16")
+    ap.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many policy steps")
+    ap.add_argument("--out", type=Path, default=Path("out/libero"), help="directory for records and tables")
+    ap.add_argument("--shard", default=None, help="i/n: run every n-th (task, trial) pair from i "
+                    "(default under accelerate launch: its rank and world size)")
+    ap.add_argument("--merge", action="store_true", help="only merge OUT's shard records into results.json/.md")
+    ap.add_argument("--save-frames", type=Path, default=None, help="write per-step overlays and one GIF per episode")
+    ap.add_argument("--save-every", type=int, default=1, help="with --save-frames: every k-th query")
+    ap.add_argument("--retry-errors", action="store_true", help="rerun episodes recorded with an error")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch CPU threads (default on CPU: 1, the renderer shares the cores)")
+    return ap.parse_args(argv)
+
+
+def config(args: argparse.Namespace) -> RolloutConfig:
+    return RolloutConfig(model=args.model, suites=args.suite, task_ids=args.task_ids, trials=args.trials,
+                         policies=args.policy, ratios=args.ratios, rankers=args.ranker, estimator=args.estimator,
+                         seed=args.seed, device=args.device, dtype=args.dtype, max_steps=args.max_steps,
+                         out=args.out, shard=parse_shard(args.shard), save_frames=args.save_frames,
+                         save_every=args.save_every, retry_errors=args.retry_errors, progress=not args.no_progress,
+                         threads=args.threads)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    try:
+        if args.merge:
+            _, text = merge_results(args.out)
+            print(f"{text}\nresults -> {args.out / 'results.md'}, {args.out / 'results.json'}")
+        else:
+            run_rollouts(config(args))
+    except JNDPatchError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
