@@ -21,6 +21,7 @@ Ctrl-C records the current episode as failed (interrupted), a second Ctrl-C with
 from __future__ import annotations
 
 import argparse
+import ast
 import sys
 from pathlib import Path
 
@@ -58,7 +59,23 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default on CPU: 1, the renderer shares the cores)")
+    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                    help="more jnd_patch.apply options, e.g. --option k_stable=150 --option compress_views=(0,)")
     return ap.parse_args(argv)
+
+
+def parse_options(items: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` pairs; values are Python literals (numbers, tuples, True) or plain strings."""
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise JNDPatchError(f"--option {item!r}: expected KEY=VALUE, e.g. k_stable=150")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
 
 
 def config(args: argparse.Namespace) -> RolloutConfig:
@@ -67,7 +84,7 @@ def config(args: argparse.Namespace) -> RolloutConfig:
                          seed=args.seed, device=args.device, dtype=args.dtype, max_steps=args.max_steps,
                          out=args.out, shard=parse_shard(args.shard), save_frames=args.save_frames,
                          save_every=args.save_every, retry_errors=args.retry_errors, progress=not args.no_progress,
-                         threads=args.threads)
+                         threads=args.threads, options=parse_options(args.option))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -31,15 +31,6 @@ from jnd_patch.libero.run import (
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Tiny models on a shared CPU: one thread avoids oversubscription."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _script():
     spec = importlib.util.spec_from_file_location("libero_rollout", ROOT / "examples" / "libero_rollout.py")
     module = importlib.util.module_from_spec(spec)
@@ -345,3 +336,15 @@ def test_real_libero_episode_through_the_script(tmp_path, capsys):
     assert script.main(argv) == 0  # resume: everything is recorded, nothing reruns
     assert (out / "episodes.jsonl").read_text().count("\n") == lines
     assert script.main(["--merge", "--out", str(out)]) == 0
+
+
+def test_patch_options_pass_through_the_cli(tmp_path):
+    script = _script()
+    args = script.parse_args(["--option", "k_stable=150", "--option", "compress_views=(0,)", "--option", "x=abc"])
+    assert script.parse_options(args.option) == {"k_stable": 150, "compress_views": (0,), "x": "abc"}
+    with pytest.raises(JNDPatchError, match="KEY=VALUE"):
+        script.parse_options(["k_stable"])
+    cfg = script.config(script.parse_args(["--ranker", "random", "--option", "bogus=1", "--out", str(tmp_path)]))
+    assert cfg.options == {"bogus": 1}
+    with pytest.raises(JNDPatchError, match=r"unknown option\(s\) \['bogus'\]"):
+        Rollout(cfg).load("libero_spatial")

@@ -147,6 +147,7 @@ class RolloutConfig:
     retry_errors: bool = False
     progress: bool = True
     threads: int | None = None  # torch CPU threads; None: 1 on CPU (see Rollout), untouched on GPU
+    options: dict[str, Any] = field(default_factory=dict)  # more jnd_patch.apply options (k_stable=150, ...)
 
     def settings(self) -> list[Setting]:
         out = [Setting(VANILLA, 0.0, "-")] if VANILLA in self.policies else []
@@ -268,8 +269,7 @@ class Rollout:
             if s.policy == VANILLA:
                 continue
             try:
-                apply(policy.model, estimator, policy=s.policy, ratio=s.ratio, ranker=s.ranker,
-                      layout=policy.layout, seed=self.cfg.seed).remove()
+                self._apply(policy, estimator, s).remove()
             except JNDPatchError as exc:
                 raise type(exc)(
                     f"setting {s.label} on --model {name}" + (f" with --estimator {est_path}" if est_path else "")
@@ -337,13 +337,17 @@ class Rollout:
         return episode_key(model=self.cfg.model, suite=task.suite, task_id=task.task_id, trial=trial, policy=s.policy,
                            ratio=s.ratio, ranker=s.ranker, seed=self.cfg.seed, max_steps=self.cfg.max_steps)
 
+    def _apply(self, policy: Policy, estimator: Any, s: Setting) -> Any:
+        options = {"seed": self.cfg.seed, **self.cfg.options}
+        return apply(policy.model, estimator, policy=s.policy, ratio=s.ratio, ranker=s.ranker,
+                     layout=policy.layout, **options)
+
     @contextmanager
     def _patched(self, loaded: _Loaded, s: Setting) -> Iterator[Any]:
         if s.policy == VANILLA:
             yield None
             return
-        handle = apply(loaded.policy.model, loaded.estimator, policy=s.policy, ratio=s.ratio, ranker=s.ranker,
-                       layout=loaded.policy.layout, seed=self.cfg.seed)
+        handle = self._apply(loaded.policy, loaded.estimator, s)
         try:
             yield handle
         finally:
