@@ -24,6 +24,11 @@ from .state import DecodeContext, EpisodeState, StepPlan, StepReport
 SCHEDULES = ("vla_cache", "uniform")
 PRUNING = "budgeted"
 ALL_POLICIES = (*sel.POLICIES, PRUNING)
+# VLA-Cache's candidate sizes per 256-token view (NOTES section 4): OpenVLA keeps 130 stable and
+# protects 120; OFT keeps 150 stable per view and protects 100 (50 per view of two).
+K_STABLE = {"openvla_oft": 150}
+K_PROTECT = {"openvla_oft": 50}
+DEFAULT_K_STABLE, DEFAULT_K_PROTECT = 130, 120
 _PATCHED: weakref.WeakKeyDictionary[nn.Module, PatchHandle] = weakref.WeakKeyDictionary()
 
 
@@ -34,8 +39,9 @@ class PatchSettings:
     KV reuse (``soft`` / ``strict_guarded``): ``layers``, ``schedule``, ``attn_layer``,
     ``guard_fraction``, ``growth``. Pruning (``budgeted``): ``prune_layer``,
     ``prune_first_step`` (prune by score alone when no previous step exists; Algorithm 2
-    itself does not prune then). Both: ``tau``, ``k_stable`` / ``k_protect`` (per 256-token
-    view, scaled with the view size; ``k_protect`` is K_a for pruning) and
+    itself does not prune then). Both: ``tau``, ``k_stable`` / ``k_protect`` (per view; None =
+    VLA-Cache's values for the backbone, ``K_STABLE`` / ``K_PROTECT``, scaled with the view
+    size; ``k_protect`` is K_a for pruning) and
     ``compress_views`` (view indices that may be compressed, e.g. ``(0,)`` = primary only;
     None = all).
     """
@@ -49,8 +55,8 @@ class PatchSettings:
     prune_layer: int = 3
     prune_first_step: bool = False
     tau: float = 0.996
-    k_stable: int = 130
-    k_protect: int = 120
+    k_stable: int | None = None
+    k_protect: int | None = None
     guard_fraction: float = 0.1
     growth: float = 0.55
     compress_views: tuple[int, ...] | None = None
@@ -67,7 +73,8 @@ class PatchSettings:
         if not self.layers:
             raise JNDPatchError("layers must name at least one controlled decoder layer")
         if self.compress_views is not None:
-            object.__setattr__(self, "compress_views", tuple(sorted(set(int(v) for v in self.compress_views))))
+            views = (self.compress_views,) if isinstance(self.compress_views, int) else self.compress_views
+            object.__setattr__(self, "compress_views", tuple(sorted({int(v) for v in views})))
             if not self.compress_views:
                 raise JNDPatchError("compress_views must name at least one view (or be None for all)")
 
@@ -125,12 +132,17 @@ class PatchHandle:
         _PATCHED[model] = _PATCHED[self.decoder] = self
 
     # ---- public API -------------------------------------------------------------------
-    def reset(self) -> None:
-        """New episode: the next step is a full computation, nothing stale survives."""
+    def reset(self, seed: int | None = None) -> None:
+        """New episode: the next step is a full computation, nothing stale survives.
+
+        The random order (``ranker="random"``) restarts from ``seed`` (default: the handle's),
+        so an episode's draws do not depend on the episodes run before it.
+        """
         self.state.reset()
         self.plan = None
-        self._pixel_values = self._manual_frames = None
+        self._pixel_values = self._manual_frames = self._frames_now = None
         self.last_step = None
+        self._rng.manual_seed(self.settings.seed if seed is None else seed)
 
     def set_frame(self, frame: torch.Tensor) -> None:
         """Give the next step's camera frame(s) (views, 3, H, W) or (3, H, W) in [0, 1].
@@ -199,10 +211,11 @@ class PatchHandle:
             prune_layer = scale_layer(s.prune_layer, n)
         else:
             layers, attn_layer, prune_layer = tuple(sorted(set(s.layers))), s.attn_layer, s.prune_layer
-        if not all(0 < i < n for i in (*layers, attn_layer, prune_layer)):
-            raise JNDPatchError(
-                f"layer indices {layers} / attn_layer {attn_layer} / prune_layer {prune_layer} outside 1..{n - 1}"
-            )
+        used = {"prune_layer": (prune_layer,)} if s.pruning else {"layers": layers, "attn_layer": (attn_layer,)}
+        for name, idx in used.items():
+            if not all(0 < i < n for i in idx):
+                raise JNDPatchError(f"{name} {idx if len(idx) > 1 else idx[0]} outside 1..{n - 1} for this "
+                                    f"{n}-layer decoder (indices after scaling; scale_layers={s.scale_layers})")
         views = s.compress_views if s.compress_views is not None else tuple(range(self.layout.views))
         if not all(0 <= v < self.layout.views for v in views):
             raise JNDPatchError(f"compress_views {views} outside the model's views 0..{self.layout.views - 1}")
@@ -210,9 +223,12 @@ class PatchHandle:
         rank_layer = first - 1 if s.ranker in NEEDS_ATTENTION else -1
         own_from = 0 if s.pruning else min(layers[0], attn_layer, *([rank_layer] if rank_layer >= 0 else []))
         scale = self.layout.tokens_per_view / 256
+        backbone = self.layout.backbone
+        k_stable = s.k_stable if s.k_stable is not None else K_STABLE.get(backbone, DEFAULT_K_STABLE)
+        k_protect = s.k_protect if s.k_protect is not None else K_PROTECT.get(backbone, DEFAULT_K_PROTECT)
         cfg = self.decoder.config
         return _Resolved(layers, attn_layer, prune_layer, rank_layer, own_from, n, cfg.hidden_size,
-                         cfg.intermediate_size, round(s.k_stable * scale), round(s.k_protect * scale), views)
+                         cfg.intermediate_size, round(k_stable * scale), round(k_protect * scale), views)
 
     def _install(self) -> None:
         get_plan = lambda: self.plan  # noqa: E731
@@ -284,9 +300,7 @@ class PatchHandle:
             st.prev_attention = plan.attention
             st.prev_entropy = torch.stack([plan.entropy[i] for i in sorted(plan.entropy)])
             st.final_visual = plan.final_visual
-        if plan is not None:
-            st.prev_rank_rows = plan.rank_rows
-        if plan is not None and plan.pruned is not None:  # its decode steps record action attention
+        if plan is not None and plan.pruning:  # its decode steps record action attention
             st.decode = DecodeContext(self._cfg.prune_layer, plan.seq_len, plan.kept[plan.last_layer])
         st.prev_frames = self._frames_now
         st.step += 1
@@ -325,6 +339,7 @@ class PatchHandle:
         s, c, lay, st = self.settings, self._cfg, self.layout, self.state
         seq_len, n_vis = embeds.shape[1], lay.num_visual
         report = StepReport(step=st.step, policy=s.policy, ranker=s.ranker, num_visual=n_vis,
+                            compressible=len(c.views) * lay.tokens_per_view,
                             reused={} if s.pruning else {i: 0 for i in c.layers})
         self.last_step = report
         if s.ratio == 0:
@@ -341,28 +356,40 @@ class PatchHandle:
             position_ids = torch.arange(seq_len, device=embeds.device)[None]
         cos, sin = compat.rotary_cos_sin(self.decoder, embeds, position_ids)
         device = embeds.device
-        common = dict(seq_len=seq_len, vis_start=lay.start, num_visual=n_vis, causal=not lay.bidirectional,
-                      attn_layer=c.attn_layer, rank_layer=c.rank_layer,
-                      text_pos=lay.text_positions(seq_len, device), cos=cos, sin=sin, device=device,
-                      num_layers=c.num_layers)
-        features = embeds[0, lay.start : lay.end]
+        action_pos = (lay.action_positions(seq_len, device) if lay.action_slots
+                      else torch.tensor([seq_len - 1], device=device))
+        plan = StepPlan.prefill_plan(
+            num_layers=c.num_layers, own_from=0 if s.pruning else c.own_from, device=device, seq_len=seq_len,
+            vis_start=lay.start, num_visual=n_vis, causal=not lay.bidirectional,
+            attn_layer=-1 if s.pruning else c.attn_layer, rank_layer=c.rank_layer, pruning=s.pruning,
+            prune_layer=c.prune_layer, action_pos=action_pos, text_pos=lay.text_positions(seq_len, device),
+            cos=cos, sin=sin, prev_kv=st.kv, prev_final=st.final_visual,
+        )
+        self._account(plan, report)
         history = st.has_history(s.pruning)
         if not history:
             report.note = "full computation (no previous step)"
-        if s.pruning:
-            pruned = features.new_empty(0, dtype=torch.long)
-            if history or s.prune_first_step:
-                pruned = self._select_pruned(features, frames, report, history)
-            action_pos = lay.action_positions(seq_len, device) if lay.action_slots else position_ids[0, -1:]
-            plan = StepPlan.build_pruned(pruned=pruned, prune_layer=c.prune_layer, action_pos=action_pos,
-                                         attn_layer=-1, **{k: v for k, v in common.items() if k != "attn_layer"})
+        if not (history or (s.pruning and s.prune_first_step)):
+            return plan
+        features = embeds[0, lay.start : lay.end]
+
+        def compress(plan: StepPlan) -> None:
+            if s.pruning:
+                plan.fill_pruned(self._select_pruned(features, frames, report, history, plan.rank_rows), c.prune_layer)
+            else:
+                plan.fill_reuse(self._select_reused(features, frames, report, plan.rank_rows))
+            self._account(plan, report)
+
+        if c.rank_layer >= 0:  # FastV / SparseVLM read this forward's layer K-1 rows: decide at layer K
+            plan.compress_at, plan.on_compress = c.rank_layer + 1, compress
         else:
-            reuse = self._select_reused(features, frames, report) if history else {}
-            plan = StepPlan.build(reuse_by_layer=reuse, own_from=c.own_from, prev_kv=st.kv,
-                                  prev_final=st.final_visual, **common)
-        report.relative_flops = relative_flops(plan.tokens_per_layer(c.num_layers), seq_len,
-                                               c.hidden, c.intermediate)
+            compress(plan)
         return plan
+
+    def _account(self, plan: StepPlan, report: StepReport) -> None:
+        c = self._cfg
+        report.relative_flops = relative_flops(plan.tokens_per_layer(c.num_layers), plan.seq_len,
+                                               c.hidden, c.intermediate)
 
     def _candidates(self, frames: torch.Tensor, attention: torch.Tensor) -> tuple[torch.Tensor, ...]:
         """Stable set minus attention-protected set, per compressed view (eq. 11 / Alg. 1-2)."""
@@ -382,20 +409,26 @@ class PatchHandle:
         return torch.cat(sims), sel.set_difference(torch.cat(stable), protected_all), protected_all
 
     def _scores(self, features: torch.Tensor, similarity: torch.Tensor | None, kind: str,
-                report: StepReport) -> torch.Tensor:
-        """Ranker scores over all N visual tokens; views not compressed get -inf."""
+                report: StepReport, rows: dict[str, torch.Tensor]) -> torch.Tensor:
+        """Ranker scores over all N visual tokens; views not compressed get -inf.
+
+        ``rows``: this forward's layer K-1 attention rows (attention rankers only).
+        """
         c, lay, n_vis = self._cfg, self.layout, self.layout.num_visual
         per_view = lay.tokens_per_view
         idx = torch.cat([torch.arange(v * per_view, (v + 1) * per_view) for v in c.views]).to(features.device)
-        rows = self.state.prev_rank_rows
         sub = lambda t: None if t is None else t.to(features.device)[..., idx]  # noqa: E731
-        if similarity is None:
+        ranker, notes = self.settings.ranker, []
+        if similarity is None:  # first step (prune_first_step): no previous frame
             similarity = features.new_ones(n_vis)
+            if ranker == "vla_cache":  # its cue needs a previous frame; never fall back to index order
+                ranker = "random"
+                notes.append("vla_cache: no previous frame on the first step; seeded random order")
         inputs = RankInputs(features=features[idx], similarity=similarity[idx].float(), estimator=self.estimator,
                             score_kind=kind, generator=self._rng, budget=round(self.settings.ratio * idx.numel()),
-                            last_row=sub(rows.get("last_row")), text_rows=sub(rows.get("text_rows")), notes=[])
+                            last_row=sub(rows.get("last_row")), text_rows=sub(rows.get("text_rows")), notes=notes)
         scores = torch.full((n_vis,), float("-inf"), device=features.device)
-        scores[idx] = rank(self.settings.ranker, inputs).to(features.device).float()
+        scores[idx] = rank(ranker, inputs).to(features.device).float()
         if inputs.notes:
             report.note = "; ".join(filter(None, [report.note, *inputs.notes]))
         return scores
@@ -411,7 +444,7 @@ class PatchHandle:
         return round(self.settings.ratio * len(self._cfg.views) * self.layout.tokens_per_view)
 
     def _select_pruned(self, features: torch.Tensor, frames: torch.Tensor, report: StepReport,
-                       history: bool) -> torch.Tensor:
+                       history: bool, rows: dict[str, torch.Tensor]) -> torch.Tensor:
         """Algorithm 2 / eq. 12: TopK of the safe candidates by abs score, then filled by score."""
         device = features.device
         budget, blocked = self._budget(), self._blocked(device)
@@ -421,7 +454,7 @@ class PatchHandle:
             similarity, protected = None, blocked[:0]
             candidates = sel.set_difference(torch.arange(self.layout.num_visual, device=device), blocked)
             report.note = "first step: pruned by score alone (prune_first_step=True)"
-        scores = self._scores(features, similarity, "abs", report)
+        scores = self._scores(features, similarity, "abs", report, rows)
         pruned, n_safe = sel.prune_order(scores, candidates, budget, blocked)
         report.pruned = int(pruned.numel())
         report.candidates = int(candidates.numel())
@@ -431,8 +464,8 @@ class PatchHandle:
         report.scores = scores.cpu()
         return pruned
 
-    def _select_reused(self, features: torch.Tensor, frames: torch.Tensor,
-                       report: StepReport) -> dict[int, torch.Tensor]:
+    def _select_reused(self, features: torch.Tensor, frames: torch.Tensor, report: StepReport,
+                       rows: dict[str, torch.Tensor]) -> dict[int, torch.Tensor]:
         """Algorithm 1: candidates, scores, budgets -> reuse set per controlled layer."""
         s, c, st, n_vis = self.settings, self._cfg, self.state, self.layout.num_visual
         device = features.device
@@ -445,7 +478,7 @@ class PatchHandle:
             allowed = prev_attn.clone()
             allowed[blocked] = float("-inf")
             guard = torch.cat([blocked, sel.top_indices(allowed, sel.guard_size(n_comp, budget, s.guard_fraction))])
-        scores = self._scores(features, similarity, "rel", report)
+        scores = self._scores(features, similarity, "rel", report, rows)
         order, n_safe = sel.reuse_order(scores, candidates, budget, s.policy, guard)
         weights = [1.0] * len(c.layers)
         if s.schedule == "vla_cache" and st.prev_entropy is not None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
@@ -15,6 +16,7 @@ class StepReport:
     policy: str
     ranker: str
     num_visual: int
+    compressible: int = 0  # visual tokens that may be compressed (those of ``compress_views``)
     reused: dict[int, int] = field(default_factory=dict)  # layer -> visual positions reused
     pruned: int = 0
     candidates: int = 0
@@ -53,7 +55,6 @@ class EpisodeState:
     prev_action_attention: torch.Tensor | None = None  # (N,) action-to-vision, previous step
     action_sum: torch.Tensor | None = None  # this step's action-to-vision rows so far (sum)
     action_count: int = 0
-    prev_rank_rows: dict[str, torch.Tensor] = field(default_factory=dict)  # rows rankers read (layer K-1)
     decode: DecodeContext | None = None
 
     def reset(self) -> None:
@@ -61,7 +62,7 @@ class EpisodeState:
         self.prev_frames = self.prev_attention = self.prev_entropy = self.final_visual = None
         self.prev_action_attention = self.action_sum = None
         self.action_count = 0
-        self.kv, self.prev_rank_rows = {}, {}
+        self.kv = {}
         self.decode = None
 
     def add_action_attention(self, total: torch.Tensor | None, count: int) -> None:
@@ -94,6 +95,10 @@ class StepPlan:
     the previous layer's rows, those that stay, and ``mask[i]`` an explicit boolean mask
     (queries x keys) where neither "causal over the rows" nor "attend to all" is right.
     Pruned positions (``pruned``, from ``prune_layer`` on) have no K/V at all.
+
+    A prefill plan starts uncompressed; ``fill_reuse`` / ``fill_pruned`` set the compression,
+    either before the forward or, for rankers that read this forward's layer K-1 attention
+    (``rank_layer``), from ``on_compress`` when layer ``compress_at`` = K is reached.
     """
 
     seq_len: int  # prefill: sequence length; decode: full layers' cache length after this step
@@ -107,7 +112,12 @@ class StepPlan:
     cos: torch.Tensor
     sin: torch.Tensor
     prefill: bool = True
-    rank_layer: int = -1  # layer whose last/text rows the attention rankers read next step; -1: none
+    pruning: bool = False
+    rank_layer: int = -1  # layer whose last/text rows the attention rankers read; -1: none
+    compress_at: int = -1  # layer at which ``on_compress`` fills the compression; -1: already filled
+    on_compress: Callable[[StepPlan], None] | None = None
+    action_pos: torch.Tensor | None = None  # rows of the action queries in a prefill (pruning)
+    positions: torch.Tensor | None = None  # 0 .. seq_len-1
     kept: dict[int, torch.Tensor] = field(default_factory=dict)
     reused: dict[int, torch.Tensor] = field(default_factory=dict)
     drop: dict[int, torch.Tensor] = field(default_factory=dict)
@@ -116,6 +126,7 @@ class StepPlan:
     rope: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # (cos, sin) at kept
     mask: dict[int, torch.Tensor | None] = field(default_factory=dict)
     pruned: torch.Tensor | None = None  # visual indices removed from prune_layer on
+    prune_layer: int = -1
     prev_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
     prev_final: torch.Tensor | None = None
     # Filled while the forward runs, committed to EpisodeState when it completes.
@@ -129,58 +140,48 @@ class StepPlan:
 
     @property
     def reusing(self) -> bool:
-        return self.prefill and self.pruned is None
+        return self.prefill and not self.pruning
 
     @classmethod
-    def build(
-        cls,
-        *,
-        reuse_by_layer: dict[int, torch.Tensor],
-        num_layers: int,
-        own_from: int,
-        device: torch.device,
-        action_pos: torch.Tensor | None = None,
-        **common,
-    ) -> StepPlan:
-        """KV reuse: derive kept/reused/drop per layer from the controlled layers' reuse sets.
+    def prefill_plan(cls, *, num_layers: int, own_from: int, device: torch.device, **common) -> StepPlan:
+        """An uncompressed prefill plan (every layer from ``own_from`` runs the plugin's path)."""
+        plan = cls(own_from=own_from, last_layer=num_layers - 1, **common)
+        plan.positions = torch.arange(plan.seq_len, device=device)
+        if plan.pruning:
+            plan.fill_pruned(plan.positions[:0], plan.prune_layer)
+        else:
+            plan.fill_reuse({})
+        return plan
+
+    def fill_reuse(self, reuse_by_layer: dict[int, torch.Tensor]) -> None:
+        """KV reuse: kept/reused/drop per layer from the controlled layers' reuse sets.
 
         ``reuse_by_layer`` maps controlled layer -> visual indices; sets must grow with depth.
         """
-        plan = cls(own_from=own_from, last_layer=num_layers - 1, **common)
-        positions = torch.arange(plan.seq_len, device=device)
-        current = torch.empty(0, dtype=torch.long, device=device)
+        positions = self.positions
+        current = positions[:0]
         kept = positions
-        rope, mask = (plan.cos, plan.sin), None
-        for i in range(own_from, num_layers):
+        rope, mask = (self.cos, self.sin), None
+        self.drop = {}
+        for i in range(self.own_from, self.last_layer + 1):
             if i in reuse_by_layer and reuse_by_layer[i].numel() > current.numel():
-                new = reuse_by_layer[i].to(device)
+                new = reuse_by_layer[i].to(positions.device)
                 if not torch.isin(current, new).all():
                     raise ValueError("reuse sets must grow with depth")
                 current = torch.sort(new).values
-                gone = torch.zeros(plan.seq_len, dtype=torch.bool, device=device)
-                gone[current + plan.vis_start] = True
-                plan.drop[i] = torch.nonzero(~gone[kept]).flatten()
+                gone = torch.zeros(self.seq_len, dtype=torch.bool, device=positions.device)
+                gone[current + self.vis_start] = True
+                self.drop[i] = torch.nonzero(~gone[kept]).flatten()
                 kept = positions[~gone]
-                rope = (plan.cos[:, kept], plan.sin[:, kept])
-                mask = positions[None, :] <= kept[:, None] if plan.causal else None
-            plan.kept[i] = kept
-            plan.rope[i] = rope
-            plan.mask[i] = mask
-            plan.reused[i] = current
-            plan.text_rows[i] = torch.searchsorted(kept, plan.text_pos)
-        return plan
+                rope = (self.cos[:, kept], self.sin[:, kept])
+                mask = positions[None, :] <= kept[:, None] if self.causal else None
+            self.kept[i] = kept
+            self.rope[i] = rope
+            self.mask[i] = mask
+            self.reused[i] = current
+            self.text_rows[i] = torch.searchsorted(kept, self.text_pos)
 
-    @classmethod
-    def build_pruned(
-        cls,
-        *,
-        pruned: torch.Tensor,
-        prune_layer: int,
-        num_layers: int,
-        device: torch.device,
-        action_pos: torch.Tensor,
-        **common,
-    ) -> StepPlan:
+    def fill_pruned(self, pruned: torch.Tensor, prune_layer: int) -> None:
         """Budgeted pruning: ``pruned`` visual indices leave the sequence at ``prune_layer``.
 
         Every layer runs the plugin's path (layers before ``prune_layer`` to record the
@@ -188,26 +189,24 @@ class StepPlan:
         positions in order, so "causal over the rows" is the right mask and RoPE uses the
         kept positions' own cos/sin.
         """
-        plan = cls(own_from=0, last_layer=num_layers - 1, **common)
-        positions = torch.arange(plan.seq_len, device=device)
-        plan.pruned = torch.sort(pruned.to(device)).values
-        gone = torch.zeros(plan.seq_len, dtype=torch.bool, device=device)
-        gone[plan.pruned + plan.vis_start] = True
+        positions = self.positions
+        self.pruned, self.prune_layer = torch.sort(pruned.to(positions.device)).values, prune_layer
+        gone = torch.zeros(self.seq_len, dtype=torch.bool, device=positions.device)
+        gone[self.pruned + self.vis_start] = True
         kept_after = positions[~gone]
-        empty = plan.pruned[:0]
-        for i in range(num_layers):
-            full = i < prune_layer or not plan.pruned.numel()
+        self.drop = {}
+        for i in range(self.own_from, self.last_layer + 1):
+            full = i < prune_layer or not self.pruned.numel()
             kept = positions if full else kept_after
             if i == prune_layer and not full:
-                plan.drop[i] = kept_after
-            plan.kept[i] = kept
-            plan.rope[i] = (plan.cos, plan.sin) if full else (plan.cos[:, kept], plan.sin[:, kept])
-            plan.mask[i] = None
-            plan.reused[i] = empty
+                self.drop[i] = kept_after
+            self.kept[i] = kept
+            self.rope[i] = (self.cos, self.sin) if full else (self.cos[:, kept], self.sin[:, kept])
+            self.mask[i] = None
+            self.reused[i] = self.pruned[:0]
             if i < prune_layer:
-                plan.text_rows[i] = plan.text_pos
-                plan.action_rows[i] = action_pos
-        return plan
+                self.text_rows[i] = self.text_pos
+                self.action_rows[i] = self.action_pos
 
     @classmethod
     def build_decode(
@@ -219,7 +218,7 @@ class StepPlan:
         **common,
     ) -> StepPlan:
         """A decode step on a pruned prefill's ragged cache; its queries are action queries."""
-        plan = cls(own_from=0, last_layer=num_layers - 1, prefill=False, **common)
+        plan = cls(own_from=0, last_layer=num_layers - 1, prefill=False, pruning=True, **common)
         n = positions.numel()
         rows = torch.arange(n, device=positions.device)
         full_keys = torch.arange(context.total + n, device=positions.device)

@@ -171,15 +171,26 @@ def test_bad_ratio_and_estimator(vla, estimator):
 
 
 @pytest.mark.parametrize("policy", ["strict_guarded", "budgeted"])
-def test_attention_rankers_read_the_recorded_rows(vla, ids, episode, estimator, policy):
-    """FastV / SparseVLM rank by the previous prefill's layer K-1 rows, recorded from q and k."""
+def test_attention_rankers_read_this_forwards_layer_k_minus_1(vla, eager_vla, ids, episode, estimator, policy):
+    """FastV ranks by the last query row at layer K-1 of the same forward (computed from q and k)."""
     with jnd_patch.apply(vla, estimator, policy=policy, ratio=0.5, ranker="fastv") as handle:
         vla.predict_action_tokens(ids, episode[0])
-        rows = handle.state.prev_rank_rows
-        last, text = rows["last_row"], rows["text_rows"]
-        assert last.shape == (256,) and text.shape == (ids.shape[1], 256)  # prompt rows after BOS (+29871)
-        assert float(last.sum()) < 1.0 and bool((last >= 0).all())
         vla.predict_action_tokens(ids, episode[1])
         step = handle.last_step
-        assert "fastv" not in step.note
-        assert torch.equal(step.scores, -last.float())
+    full = torch.cat([ids, torch.full_like(ids[:, :1], 29871)], dim=1)
+    with torch.no_grad():
+        out = eager_vla.language_model(inputs_embeds=eager_vla.embed(full, episode[1]), output_attentions=True)
+    k_minus_1 = 0  # K = 1 on 12 layers for both paradigms (2 and 3 scale to 1)
+    last_row = out.attentions[k_minus_1][0, :, -1, 1:257].mean(0)
+    assert "fastv" not in step.note
+    assert torch.allclose(step.scores, -last_row, atol=1e-6)
+    assert (step.pruned if policy == "budgeted" else max(step.reused.values())) == 128
+
+
+@pytest.mark.parametrize("policy", ["strict_guarded", "budgeted"])
+def test_sparsevlm_has_its_raters_in_the_forward(vla, ids, episode, estimator, policy):
+    with jnd_patch.apply(vla, estimator, policy=policy, ratio=0.5, ranker="sparsevlm") as handle:
+        vla.predict_action_tokens(ids, episode[0])
+        vla.predict_action_tokens(ids, episode[1])
+        step = handle.last_step
+    assert "sparsevlm" not in step.note and bool(torch.isfinite(step.scores).all())

@@ -27,14 +27,14 @@ from jnd_patch.estimators.objective import (
     discrete_action_kl,
     jnd_loss,
 )
-from jnd_patch.estimators.train import TrainConfig, main, optimizer_path, tiny_target, train
+from jnd_patch.estimators.train import TrainConfig, load_target, main, optimizer_path, train
 from jnd_patch.layout import VisualLayout
 from jnd_patch.libero import preprocess_image
 from jnd_patch.tiny import moving_object_frames, tiny_llama_config
 
 
 def small_target(seed: int = 0):
-    return tiny_target("tiny", seed, tiny_llama_config(layers=2))
+    return load_target("tiny", seed, config=tiny_llama_config(layers=2))
 
 
 def synthetic_frames(steps: int, seed: int) -> list[np.ndarray]:
@@ -105,7 +105,7 @@ def test_d_act_zero_for_zero_perturbation_positive_for_random():
 
 
 def test_oft_one_view_perturbed_other_clean():
-    target = tiny_target("tiny-oft", 0, tiny_llama_config(layers=2))
+    target = load_target("tiny-oft", 0, config=tiny_llama_config(layers=2))
     vla = target.model.requires_grad_(False)
     sample = ObservationSample(np.concatenate([synthetic_frames(1, 4)[0], synthetic_frames(1, 5)[0]]), "open it",
                                np.linspace(-1, 1, 8).astype(np.float32), 0, 0)
@@ -190,7 +190,9 @@ def test_short_run_lowers_loss_raises_magnitude(shards, tmp_path):
 
 
 def test_cli_train_and_resume(shards, tmp_path, monkeypatch):
-    monkeypatch.setattr(train_module, "tiny_target", lambda name, seed: small_target(seed))
+    real_load = train_module.load_target
+    monkeypatch.setattr(train_module, "load_target",
+                        lambda name, seed, device: real_load(name, seed, device, config=tiny_llama_config(layers=2)))
     out = tmp_path / "cli.safetensors"
     common = ["--policy", "tiny", "--data", str(shards), "--out", str(out), "--batch-size", "1", "--cpu",
               "--no-progress", "--reduction", "8"]

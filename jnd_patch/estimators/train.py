@@ -75,61 +75,37 @@ class Target:
 
 
 # ---- targets ------------------------------------------------------------------------------
-def tiny_target(name: str = "tiny", seed: int = 0, config: LlamaConfig | None = None) -> Target:
-    """A tiny random stand-in of ``jnd_patch.tiny`` (``tiny`` / ``tiny-oft``; ``config``: its LlamaConfig).
+def load_target(name: str, seed: int = 0, device: str | torch.device = "cpu",
+                config: LlamaConfig | None = None) -> Target:
+    """A policy of ``jnd_patch.adapters.load_policy`` (``tiny``, ``tiny-oft``, hub id or directory).
 
-    Inputs are built as the adapters' tiny policies build them: toy prompt ids, OpenVLA's
-    pixel normalisation, proprio as stored (the random model has no dataset statistics).
+    Observations become model inputs through the policy's own ``model_inputs`` (processor,
+    proprio normalisation), exactly as in its rollouts. ``config`` swaps a tiny model for one
+    of another size (tests). A real OFT checkpoint needs the policy to expose a
+    ``training_model``: a module with ``.projector`` and a differentiable ``action_chunk``.
     """
     from .. import tiny
-    from ..adapters import TINY, toy_prompt_ids
-
-    if name not in TINY:
-        raise JNDPatchError(f"unknown tiny model {name!r}; use one of {sorted(TINY)}")
-    vla = (tiny.TinyOFT if TINY[name] == "oft" else tiny.TinyOpenVLA)(config=config, seed=seed)
-    layout = resolve_model(vla, None).layout
-
-    def inputs(sample: ObservationSample) -> PolicyInputs:
-        ids = torch.tensor([toy_prompt_ids(sample.instruction)])
-        pv = tiny.frames_to_pixel_values(sample.frames_tensor())
-        prop = None
-        if is_continuous(vla):
-            if sample.proprio is None:
-                raise JNDPatchError(f"{name} reads proprio, the observation has none (step {sample.step})")
-            prop = torch.as_tensor(sample.proprio, dtype=torch.float32)[None]
-        return PolicyInputs(ids, pv, prop)
-
-    return Target(vla, inputs, name, layout.backbone, layout.views, vla.config.hidden_size, layout.grid)
-
-
-def load_target(name: str, seed: int = 0, device: str | torch.device = "cpu") -> Target:
-    """``tiny`` / ``tiny-oft`` here; a real checkpoint through ``jnd_patch.adapters.load_policy``.
-
-    A real checkpoint needs the policy to expose ``model_inputs(images, instruction, proprio)``
-    (processor + proprio normalisation, as tensors) and, for OFT, a ``training_model`` with
-    ``.projector`` and a differentiable ``action_chunk``.
-    """
     from ..adapters import TINY, load_policy
 
-    if name in TINY:
-        return tiny_target(name, seed)
-    policy = load_policy(name, device=device)
-    model_inputs = getattr(policy, "model_inputs", None)
+    policy = load_policy(name, device=device, seed=seed)
     model = getattr(policy, "training_model", None) or policy.model
-    if model_inputs is None or (policy.family == "oft" and not is_continuous(model)):
+    if config is not None:
+        if name not in TINY:
+            raise JNDPatchError(f"config= only resizes the tiny models, not {name!r}")
+        model = (tiny.TinyOFT if policy.family == "oft" else tiny.TinyOpenVLA)(config=config, seed=seed)
+    if policy.family == "oft" and not is_continuous(model):
         raise JNDPatchError(
-            f"{name}: this jnd_patch.adapters Policy does not expose model_inputs(images, instruction, proprio)"
-            + (" and a training_model with a differentiable action_chunk" if policy.family == "oft" else "")
-            + "; estimator training on real checkpoints needs them"
+            f"{name}: OFT training needs a differentiable action_chunk(input_ids, pixel_values, proprio); this "
+            "jnd_patch.adapters Policy exposes no training_model that has one"
         )
 
     def inputs(sample: ObservationSample) -> PolicyInputs:
-        x = model_inputs(list(sample.frames), sample.instruction, sample.proprio)
+        x = policy.model_inputs(list(sample.frames), sample.instruction, sample.proprio)
         return PolicyInputs(x["input_ids"], x["pixel_values"], x.get("proprio"))
 
-    lay = policy.layout
-    return Target(model, inputs, name, lay.backbone, lay.views, resolve_model(policy.model, None).decoder.config
-                  .hidden_size, lay.grid)
+    lay = resolve_model(model, None).layout
+    return Target(model, inputs, name, lay.backbone, lay.views, resolve_model(model, None).decoder.config.hidden_size,
+                  lay.grid)
 
 
 def prepare_vla(vla: nn.Module, device: torch.device) -> nn.Module:
@@ -385,4 +361,4 @@ if __name__ == "__main__":  # pragma: no cover
 
 
 __all__ = ["Target", "TrainConfig", "load_optimizer", "load_target", "main", "save_checkpoint", "save_optimizer",
-           "tiny_target", "train"]
+           "train"]

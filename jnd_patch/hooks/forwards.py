@@ -62,6 +62,9 @@ def attention_forward(attn: nn.Module, idx: int):
 
 
 def _layer_step(layer: nn.Module, idx: int, plan: StepPlan, hidden: torch.Tensor, kwargs: dict) -> Any:
+    if idx == plan.compress_at:  # the selection reads this forward's layer K-1 attention
+        plan.compress_at = -1
+        plan.on_compress(plan)
     if idx in plan.drop:
         hidden = hidden.index_select(1, plan.drop[idx])
     residual = hidden
