@@ -13,6 +13,7 @@ from jnd_patch.tiny import (
     TinyOFT,
     TinyOpenVLA,
     frames_to_pixel_values,
+    moving_object_frames,
     prompt_ids,
     random_pixel_values,
     random_proprio,
@@ -264,13 +265,15 @@ def test_pruned_oft_equals_masked_reference(oft, ids, frames, proprio, est2, vie
     eager = TinyOFT(config=tiny_llama_config(attn="eager"), seed=0)
     eager.load_state_dict(oft.state_dict())
     est = est2 if views is None else JNDEstimator(EstimatorConfig(dim=64, views=1, reduction=8, backbone="openvla_oft"))
+    episode = [torch.cat([f, f], dim=1) for f in moving_object_frames(2, seed=5, speed=10)]  # both views
     with jnd_patch.apply(oft, est, policy="budgeted", ratio=0.75, compress_views=views) as handle:
-        oft(ids, frames[0], proprio)
-        out = oft(ids, frames[1], proprio)
+        oft(ids, episode[0], proprio)
+        out = oft(ids, episode[1], proprio)
         pruned = handle.last_step.selected
+        assert handle.last_step.candidates > 0  # stable patches minus the action-slot-protected ones
     assert pruned.numel() == round(0.75 * (N_VIS if views is None else 256))
     if views == (0,):
         assert bool((pruned < 256).all())  # the wrist view is left untouched
     with torch.no_grad(), hide_keys(eager.language_model.model, pruned, prune_layer=1, start=1, causal=False):
-        ref = eager(ids, frames[1], proprio)
+        ref = eager(ids, episode[1], proprio)
     assert torch.allclose(out.actions, ref.actions, atol=ATOL)

@@ -7,6 +7,7 @@ from reference import hide_keys
 import jnd_patch
 from jnd_patch import JNDPatchError
 from jnd_patch import selection as sel
+from jnd_patch.flops import prefill_flops
 from jnd_patch.hooks import compat
 from jnd_patch.tiny import TinyOpenVLA, moving_object_frames, tiny_llama_config
 
@@ -27,7 +28,7 @@ def episode() -> list[torch.Tensor]:
     return moving_object_frames(3, seed=3, speed=10)
 
 
-def masked_reference(model: TinyOpenVLA, ids, pv, pruned: torch.Tensor, prune_layer: int):
+def masked_reference(model: TinyOpenVLA, ids, pv, pruned: torch.Tensor, prune_layer: int = 1):
     with hide_keys(model.language_model.model, pruned, prune_layer, start=1, causal=True):
         return model.predict_action_tokens(ids, pv)
 
@@ -65,7 +66,33 @@ def test_pruned_model_equals_masked_reference(vla, eager_vla, ids, episode, esti
             assert torch.allclose(log, ref_log, atol=ATOL)
 
 
+def test_pruning_at_layer_3_unscaled_and_its_action_attention(vla, eager_vla, ids, episode, estimator):
+    """The paper's layer index 3 verbatim; action attention = eager attention of the 7 action queries."""
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5, prune_layer=3, scale_layers=False) as handle:
+        vla.predict_action_tokens(ids, episode[0])
+        recorded = handle.state.action_sum / handle.state.action_count
+        assert handle.state.action_count == 7 * 3  # 7 action queries x layers 0, 1, 2
+        tok, log = vla.predict_action_tokens(ids, episode[1])
+        pruned = handle.last_step.selected
+    ref_tok, ref_log = masked_reference(eager_vla, ids, episode[1], pruned, prune_layer=3)
+    assert torch.equal(tok, ref_tok) and torch.allclose(log, ref_log, atol=ATOL)
+    # independent reference: the unpatched eager model's output_attentions over the same 7 queries
+    full = torch.cat([ids, torch.full_like(ids[:, :1], 29871)], dim=1)
+    lm, rows = eager_vla.language_model, []
+    with torch.no_grad():
+        out = lm(inputs_embeds=eager_vla.embed(full, episode[0]), output_attentions=True, use_cache=True)
+        rows += [a[0, :, -1, 1:257].mean(0) for a in out.attentions[:3]]
+        nxt = out.logits[:, -1].argmax(-1, keepdim=True)
+        for _ in range(6):
+            out = lm(input_ids=nxt, output_attentions=True, use_cache=True,
+                     **{compat.CACHE_KWARG: compat.output_cache(out)})
+            rows += [a[0, :, -1, 1:257].mean(0) for a in out.attentions[:3]]
+            nxt = out.logits[:, -1].argmax(-1, keepdim=True)
+    assert torch.allclose(recorded, torch.stack(rows).mean(0), atol=1e-6)
+
+
 def test_pruning_changes_the_output_and_cuts_the_cache(vla, ids, episode, estimator):
+    vanilla_log = vla.predict_action_tokens(ids, episode[1])[1]
     cache_lengths = []
     decoder = vla.language_model.model
     hook = decoder.register_forward_hook(
@@ -78,8 +105,9 @@ def test_pruning_changes_the_output_and_cuts_the_cache(vla, ids, episode, estima
         with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5) as handle:
             vla.predict_action_tokens(ids, episode[0])
             cache_lengths.clear()
-            vla.predict_action_tokens(ids, episode[1])
+            _, log = vla.predict_action_tokens(ids, episode[1])
             kappa = handle.last_step.pruned
+            rel = handle.last_step.relative_flops
     finally:
         hook.remove()
     seq = ids.shape[1] + 1 + 256
@@ -88,6 +116,38 @@ def test_pruning_changes_the_output_and_cuts_the_cache(vla, ids, episode, estima
     assert first[0] == seq and first[1:] == [seq - kappa] * (len(first) - 1)
     last = cache_lengths[-1]
     assert last[0] == seq + 6 and last[1] == seq - kappa + 6
+    assert not torch.allclose(log, vanilla_log, atol=1e-4)  # pruned tokens are really gone
+    cfg = vla.config
+    per_layer = [seq] + [seq - kappa] * (cfg.num_hidden_layers - 1)  # pruned before layer 1 (3 scaled)
+    expected = prefill_flops(per_layer, cfg.hidden_size, cfg.intermediate_size) / prefill_flops(
+        [seq] * cfg.num_hidden_layers, cfg.hidden_size, cfg.intermediate_size)
+    assert rel == pytest.approx(expected)
+
+
+def independent_candidates(handle, prev_pv, pv, k_stable: int, k_protect: int, prev_attention) -> torch.Tensor:
+    lay = handle.layout
+    sim = sel.patch_similarity(lay.frames(pv)[0], lay.frames(prev_pv)[0], 14)
+    stable = sel.stable_set(sim, 0.996, k_stable)
+    return stable[~torch.isin(stable, sel.top_indices(prev_attention, k_protect))]
+
+
+@pytest.mark.parametrize("ratio", [0.25, 0.875])  # candidates more / fewer than kappa
+def test_candidates_are_algorithm_2s(vla, ids, episode, estimator, ratio):
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=ratio, k_stable=200, k_protect=40) as handle:
+        vla.predict_action_tokens(ids, episode[0])
+        prev_attention = handle.state.action_sum / handle.state.action_count
+        vla.predict_action_tokens(ids, episode[1])
+        step = handle.last_step
+    expected = independent_candidates(handle, episode[0], episode[1], 200, 40, prev_attention)
+    assert step.candidates == expected.numel() > 0
+    assert torch.equal(torch.sort(step.protected).values, torch.sort(sel.top_indices(prev_attention, 40)).values)
+    kappa = round(ratio * 256)
+    if expected.numel() >= kappa:  # TopK of the candidates by abs score, nothing else
+        assert step.fallback == 0
+        assert torch.equal(step.selected, sel.top_indices(step.scores, kappa, among=expected))
+    else:  # all candidates, then the best-scoring others
+        assert step.fallback == kappa - expected.numel()
+        assert set(step.selected[: expected.numel()].tolist()) == set(expected.tolist())
 
 
 def test_exact_budget_candidates_first_then_by_score(vla, ids, episode, estimator):
@@ -160,9 +220,19 @@ def test_generate_under_pruning(vla, ids, episode, estimator):
     assert torch.equal(out[0, -7:], expected)
 
 
-def test_bad_ratio_and_estimator(vla, estimator):
-    with pytest.raises(JNDPatchError, match="ratio"):
-        jnd_patch.apply(vla, estimator, policy="budgeted", ratio=1.0)
+@pytest.mark.parametrize("ratio", [1.0, -0.1, float("nan"), "0.5", None])
+def test_bad_ratio(vla, estimator, ratio):
+    with pytest.raises(JNDPatchError, match="ratio must be in"):
+        jnd_patch.apply(vla, estimator, policy="budgeted", ratio=ratio)
+
+
+def test_bad_layers_name_the_option(vla, estimator):
+    with pytest.raises(JNDPatchError, match="prune_layer 12 outside 1..11"):
+        jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5, prune_layer=12, scale_layers=False)
+    jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5, prune_layer=3, scale_layers=False).remove()
+
+
+def test_bad_estimator(vla, estimator):
     from jnd_patch import EstimatorConfig, JNDEstimator
 
     wrong = JNDEstimator(EstimatorConfig(dim=32, reduction=8))

@@ -89,3 +89,17 @@ def test_attention_probs_causal():
     assert torch.allclose(p.sum(-1), torch.ones(2, 3))
     assert p[:, 0, 1:].abs().max() == 0 and p[:, 1, 3:].abs().max() == 0
     assert p[:, 2].min() > 0
+
+
+def test_prune_order_is_eq_12():
+    scores = torch.tensor([0.9, 0.1, 0.8, 0.7, 0.3, 0.6, 0.2, 0.5])
+    candidates = torch.tensor([1, 3, 5, 6])
+    blocked = torch.tensor([0])
+    # |C| >= kappa: TopK of the candidates by score only
+    order, n_safe = sel.prune_order(scores, candidates, 2, blocked)
+    assert order.tolist() == [3, 5] and n_safe == 2
+    # |C| < kappa: all candidates (by score), then the best-scoring others, never a blocked one
+    order, n_safe = sel.prune_order(scores, candidates, 6, blocked)
+    assert order.tolist() == [3, 5, 6, 1, 2, 7] and n_safe == 4
+    with pytest.raises(ValueError, match="cannot reach budget"):
+        sel.prune_order(scores, candidates, 8, blocked)
