@@ -12,7 +12,8 @@
    frame in order; the first frame of an episode has no previous step and is not scored):
    deviation of the patched model's actions from the unpatched model's at KV reuse 0.6 / 0.8
    (``strict_guarded``) and pruning 0.75 / 0.875 (``budgeted``), for the ``jnd`` ranker (the
-   trained estimator), ``jnd`` with the untrained initial estimator, ``random`` and ``vla_cache``.
+   trained estimator), ``jnd`` with the untrained initial estimator, ``random`` (pooled over 3
+   seeds, so its ``pairs`` count is 3x) and ``vla_cache``.
    OpenVLA-shaped: agreement of the 7 greedy action tokens and KL(P_vanilla || P_patched) over
    the 256 action bins at the 7 positions of the patched model's own greedy decode; OFT-shaped:
    L1 between the (8, 7) action chunks.
@@ -20,7 +21,7 @@
 The tiny models have random weights: what they do with an image is arbitrary, so the numbers
 say whether the estimator learned *that* model's sensitivities, not anything about a real VLA.
 
-    python benchmarks/bench_estimator.py [--policy tiny|tiny-oft] [--data DIR] [--train-steps 100]
+    python benchmarks/bench_estimator.py [--model tiny|tiny-oft] [--data DIR] [--train-steps 100]
 """
 
 from __future__ import annotations
@@ -38,11 +39,12 @@ import jnd_patch
 from jnd_patch.estimators.collect import collect
 from jnd_patch.estimators.data import ObservationSample, ShardDataset, ShardWriter, episodes
 from jnd_patch.estimators.objective import ActionResponse, Objective, discrete_action_kl
-from jnd_patch.estimators.train import TrainConfig, tiny_target, train
+from jnd_patch.estimators.train import TrainConfig, load_target, train
 from jnd_patch.tiny import moving_object_frames
 
 SETTINGS = (("strict_guarded", 0.6), ("strict_guarded", 0.8), ("budgeted", 0.75), ("budgeted", 0.875))
 RANKERS = ("jnd", "jnd-untrained", "random", "vla_cache")
+RANDOM_SEEDS = (0, 1, 2)
 INSTRUCTIONS = ("put the red block in the basket", "pick up the red block", "push the red block to the left",
                 "move the red block next to the plate")
 
@@ -118,19 +120,20 @@ def evaluate(target, held_out, estimators, settings, rankers) -> list[dict]:
             est = estimators["untrained" if ranker == "jnd-untrained" else "trained"]
             metrics: dict[str, list[float]] = {}
             flops, compressed = [], []
-            with jnd_patch.apply(target.model, est, policy=policy, ratio=ratio,
-                                 ranker="jnd" if ranker.startswith("jnd") else ranker) as handle:
-                for e, refs in zip(held_out, vanilla, strict=True):
-                    handle.reset()
-                    for t, (s, ref) in enumerate(zip(e, refs, strict=True)):
-                        got = respond(target, s)
-                        if t == 0:
-                            continue
-                        for k, v in deviation(ref, got).items():
-                            metrics.setdefault(k, []).append(v)
-                        rep = handle.last_step
-                        flops.append(rep.relative_flops)
-                        compressed.append((rep.pruned or max(rep.reused.values(), default=0)) / rep.num_visual)
+            for seed in RANDOM_SEEDS if ranker == "random" else (0,):  # random: pooled over seeds
+                with jnd_patch.apply(target.model, est, policy=policy, ratio=ratio, seed=seed,
+                                     ranker="jnd" if ranker.startswith("jnd") else ranker) as handle:
+                    for e, refs in zip(held_out, vanilla, strict=True):
+                        handle.reset()
+                        for t, (s, ref) in enumerate(zip(e, refs, strict=True)):
+                            got = respond(target, s)
+                            if t == 0:
+                                continue
+                            for k, v in deviation(ref, got).items():
+                                metrics.setdefault(k, []).append(v)
+                            rep = handle.last_step
+                            flops.append(rep.relative_flops)
+                            compressed.append((rep.pruned or max(rep.reused.values(), default=0)) / rep.num_visual)
             rows.append({"policy": policy, "ratio": ratio, "ranker": ranker, "pairs": len(flops),
                          "compressed": statistics.mean(compressed), "rel_flops": statistics.mean(flops),
                          **{k: statistics.mean(v) for k, v in metrics.items()},
@@ -144,7 +147,7 @@ def perturbation_check(target, held_out, estimator, objective: Objective, fracti
     mean token norm) hits only the ``fraction`` of tokens with the highest / lowest abs score, or a
     random ``fraction`` (same noise)."""
     g = torch.Generator().manual_seed(seed)
-    out: dict[str, list[float]] = {"highest score": [], "random": [], "lowest score": []}
+    out: dict[str, list[float]] = {"highest score": [], "random": [], "lowest score": [], "score sd/mean": []}
     for e in held_out:
         for s in e:
             resp = ActionResponse(target.model, target.inputs(s))
@@ -154,7 +157,9 @@ def perturbation_check(target, held_out, estimator, objective: Objective, fracti
             k = max(1, round(fraction * n))
             noise = torch.randn(f.shape, generator=g)
             noise = noise / noise.norm(dim=-1, keepdim=True) * f.norm(dim=-1).mean()
-            order = torch.argsort(estimator.scores(f, kind="abs")[0], descending=True)
+            scores = estimator.scores(f, kind="abs")[0]
+            out["score sd/mean"].append(float(scores.std() / scores.mean()))
+            order = torch.argsort(scores, descending=True)
             groups = {"highest score": order[:k], "random": torch.randperm(n, generator=g)[:k],
                       "lowest score": order[-k:]}
             with torch.no_grad():
@@ -179,7 +184,7 @@ def table(rows: list[dict]) -> str:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--policy", choices=("tiny", "tiny-oft"), default="tiny")
+    p.add_argument("--model", choices=("tiny", "tiny-oft"), default="tiny")
     p.add_argument("--source", choices=("auto", "libero", "synthetic"), default="auto",
                    help="auto: LIBERO if the simulator is installed, else synthetic")
     p.add_argument("--data", help="observation shards collected before (overrides --source)")
@@ -201,24 +206,25 @@ def main() -> None:
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
-    target = tiny_target(args.policy, seed=args.seed)
+    target = load_target(args.model, seed=args.seed)
     views = target.views
     work = Path(tempfile.mkdtemp(prefix="bench_estimator_"))
-    source_kind = args.source
+    source_kind, note = args.source, ""
     if source_kind == "auto":
         source_kind = "libero" if simulator_available() else "synthetic"
+        note = "; the LIBERO simulator is not installed" if source_kind == "synthetic" else ""
     if args.data:
         all_eps = episodes(ShardDataset(args.data, shuffle=False))
         source = f"shards {args.data}"
     elif source_kind == "libero":
-        all_eps = libero_episodes(args.policy, args.suite, args.tasks, args.trials, args.max_steps, work / "libero",
+        all_eps = libero_episodes(args.model, args.suite, args.tasks, args.trials, args.max_steps, work / "libero",
                                   args.seed)
         source = (f"LIBERO {args.suite} tasks 0-{args.tasks - 1} x {args.trials} trials, {args.max_steps} steps, "
-                  f"rolled out by the vanilla {args.policy} policy")
+                  f"rolled out by the vanilla {args.model} policy")
     else:
         n = args.train_episodes + args.eval_episodes
         all_eps = synthetic_episodes(n, args.steps_per_episode, views, args.seed)
-        source = "synthetic moving-object episodes (jnd_patch.tiny.moving_object_frames; no LIBERO simulator)"
+        source = f"synthetic moving-object episodes (jnd_patch.tiny.moving_object_frames{note})"
     if len(all_eps) <= args.eval_episodes:
         raise SystemExit(f"{len(all_eps)} episodes: need more than --eval-episodes {args.eval_episodes}")
     train_eps, held_out = all_eps[: -args.eval_episodes], [e[: args.eval_steps] for e in all_eps[-args.eval_episodes:]]
@@ -252,11 +258,11 @@ def main() -> None:
               for name, est in (("trained", trained), ("untrained", untrained))}
     print(f"evaluation: {time.perf_counter() - t0:.0f} s\n")
     print("what the estimator was trained for: D_act on held-out frames when noise of the mean token norm hits only "
-          "the quarter of tokens with the highest / a random / the lowest abs score")
+          "the quarter of tokens with the highest / a random / the lowest abs score; spread of the abs scores")
     for name, c in checks.items():
         print(f"  {name:9s} estimator: " + ", ".join(f"{k} {v:.5f}" for k, v in c.items()))
     print()
-    print(f"{args.policy} (random weights), deviation from the unpatched model on held-out frame pairs "
+    print(f"{args.model} (random weights), deviation from the unpatched model on held-out frame pairs "
           f"(mean ± sd over pairs):\n")
     print(table(rows))
 

@@ -194,7 +194,7 @@ def test_cli_train_and_resume(shards, tmp_path, monkeypatch):
     monkeypatch.setattr(train_module, "load_target",
                         lambda name, seed, device: real_load(name, seed, device, config=tiny_llama_config(layers=2)))
     out = tmp_path / "cli.safetensors"
-    common = ["--policy", "tiny", "--data", str(shards), "--out", str(out), "--batch-size", "1", "--cpu",
+    common = ["--model", "tiny", "--data", str(shards), "--out", str(out), "--batch-size", "1", "--cpu",
               "--no-progress", "--reduction", "8"]
     assert main([*common, "--steps", "1", "--lambda-mag", "0.02", "--support", "vocab"]) == 0
     first = load_estimator(out)
@@ -340,4 +340,4 @@ def test_collect_writes_what_the_policy_saw(tmp_path, monkeypatch):
         assert np.array_equal(r.frames, np.stack(ob.images)) and np.array_equal(r.proprio, ob.proprio)
         assert r.instruction == "pick up the black bowl"
     desc = describe_shards(tmp_path / "c")["sources"][0]
-    assert desc["source"] == "libero-rollout" and desc["policy"] == "tiny-oft" and desc["tasks"] == [3]
+    assert desc["source"] == "libero-rollout" and desc["model"] == "tiny-oft" and desc["tasks"] == [3]

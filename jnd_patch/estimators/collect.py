@@ -30,7 +30,7 @@ def collect(policy, tasks: Sequence, trials: Sequence[int], out_dir: str | os.Pa
 
     if every < 1:
         raise JNDPatchError(f"every must be >= 1, got {every}")
-    desc = {"source": "libero-rollout", "policy": policy.name, "suites": sorted({t.suite for t in tasks}),
+    desc = {"source": "libero-rollout", "model": policy.name, "suites": sorted({t.suite for t in tasks}),
             "tasks": [t.task_id for t in tasks], "trials": list(trials), "max_steps": max_steps, "every": every}
     summary = {"episodes": 0, "successes": 0, "observations": 0, "seconds": 0.0}
     t0 = time.perf_counter()
@@ -67,9 +67,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ..libero import load_tasks
 
     p = argparse.ArgumentParser(prog="python -m jnd_patch.estimators.collect", description=__doc__.split("\n")[0])
-    p.add_argument("--policy", required=True, help="tiny, tiny-oft, or a hub id / local checkpoint")
+    p.add_argument("--model", required=True, help="tiny, tiny-oft, or a hub id / local checkpoint")
     p.add_argument("--suite", required=True, help="libero_spatial, libero_object, libero_goal or libero_10")
-    p.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids (default: all)")
+    p.add_argument("--task-ids", type=int, nargs="+", default=None, help="task ids (default: all)")
     p.add_argument("--trials", type=int, default=1, help="initial states 0..n-1 per task")
     p.add_argument("--max-steps", type=int, default=None, help="policy steps per episode (default: the suite's)")
     p.add_argument("--every", type=int, default=1, help="keep every k-th model query")
@@ -82,8 +82,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise JNDPatchError("--trials must be >= 1")
     if torch.device(args.device).type == "cpu":
         torch.set_num_threads(1)  # the simulator renders on the same cores (see jnd_patch.libero.run)
-    policy = load_policy(args.policy, device=args.device, suite=args.suite)
-    tasks = load_tasks(args.suite, args.tasks)
+    policy = load_policy(args.model, device=args.device, suite=args.suite)
+    tasks = load_tasks(args.suite, args.task_ids)
     summary = collect(policy, tasks, list(range(args.trials)), args.out, max_steps=args.max_steps, every=args.every,
                       shard_size=args.shard_size, progress=not args.no_progress)
     print(f"{summary['observations']} observations from {summary['episodes']} episodes "

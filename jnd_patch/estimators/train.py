@@ -275,7 +275,7 @@ def save_checkpoint(estimator: JNDEstimator, opt: torch.optim.Optimizer, out: st
 # ---- CLI ----------------------------------------------------------------------------------
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m jnd_patch.estimators.train", description=__doc__.split("\n")[0])
-    p.add_argument("--policy", required=True, help="tiny, tiny-oft, or a hub id / local path (see jnd_patch.adapters)")
+    p.add_argument("--model", required=True, help="tiny, tiny-oft, or a hub id / local path (see jnd_patch.adapters)")
     p.add_argument("--data", required=True, nargs="+", help="observation shard directories or files")
     p.add_argument("--out", required=True, help="estimator checkpoint to write (.safetensors)")
     p.add_argument("--resume", help="estimator checkpoint to continue from (its optimizer state beside it)")
@@ -321,14 +321,14 @@ def _objective(args: argparse.Namespace, target: Target, previous: dict | None) 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     acc = _accelerator(cpu=args.cpu or not torch.cuda.is_available())
-    target = load_target(args.policy, seed=args.seed, device=acc.device)
+    target = load_target(args.model, seed=args.seed, device=acc.device)
     start, optim_state = 0, None
     if args.resume:
         estimator = load_estimator(args.resume)
         start = int(estimator.config.training.get("step", 0))
         if estimator.config.dim != target.dim or estimator.config.views != target.views:
             raise JNDPatchError(f"{args.resume} was trained for dim {estimator.config.dim} / "
-                                f"{estimator.config.views} view(s), {args.policy} has {target.dim} / {target.views}")
+                                f"{estimator.config.views} view(s), {args.model} has {target.dim} / {target.views}")
         candidate = optimizer_path(args.resume)
         optim_state = candidate if candidate.is_file() else None
         if optim_state is None and acc.is_main_process:
@@ -345,7 +345,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         raise JNDPatchError(f"{args.resume} is already at step {start}; pass --steps > {start} to continue")
     data = ShardDataset(args.data, shuffle=True, seed=args.seed + start, loop=True,
                         rank=acc.process_index, world_size=acc.num_processes)
-    provenance = {"policy": args.policy, "data": describe_shards(args.data),
+    provenance = {"model": args.model, "data": describe_shards(args.data),
                   "resumed_from": os.fspath(args.resume) if args.resume else None}
     hist = train(target, data, estimator, config, out=args.out, start_step=start, optimizer_state=optim_state,
                  accelerator=acc, provenance=provenance, progress=not args.no_progress, log_file=args.log_file)
