@@ -10,7 +10,8 @@ blue) and an animated GIF.
 
 ``--model``: ``tiny`` / ``tiny-oft`` (random stand-ins) or a checkpoint that
 ``jnd_patch.adapters.load_policy`` loads (hub id or local path; real ones need transformers
-4.40.1). Without ``--estimator`` a freshly initialised one is used and the sheet says so.
+4.40.1); ``--suite`` / ``--unnorm-key`` pick the dataset statistics of a multi-suite one.
+Without ``--estimator`` a freshly initialised one is used and the sheet says so.
 Frames: ``--images`` (files, ``views`` consecutive files per observation, resized to 224 px
 as they are), ``--hdf5`` (a LIBERO demonstration; rotated and resized like the evaluation),
 or by default the tiny model's synthetic moving-object frames. Pixel values are built with
@@ -81,11 +82,13 @@ def main() -> None:
     ap.add_argument("--ranker", default="jnd")
     ap.add_argument("--instruction", default=None, help=f"default: the demo's, else {DEFAULT_INSTRUCTION!r}")
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--suite", default=None, help="dataset statistics of this LIBERO suite (multi-suite checkpoints)")
+    ap.add_argument("--unnorm-key", default=None, help="dataset statistics key (overrides --suite)")
     args = ap.parse_args()
     if args.count < 1 or args.steps < 0 or not 0 < args.ratio < 1:
         ap.error("--count must be >= 1, --steps >= 0 and --ratio in (0, 1)")
 
-    policy = load_policy(args.model, device=args.device)
+    policy = load_policy(args.model, device=args.device, suite=args.suite, unnorm_key=args.unnorm_key)
     model, layout = policy.model, policy.layout
     if args.estimator is not None:
         estimator, source = jnd_patch.load_estimator(args.estimator, device=args.device), args.estimator.name

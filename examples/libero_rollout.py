@@ -14,8 +14,18 @@ FLOPs, query latency, control frequency, achieved reuse / prune ratio.
     python examples/libero_rollout.py --merge --out out/table1
 
 Per-episode records are appended to OUT/episodes*.jsonl as episodes finish; rerunning the same
-command resumes. A crashed episode is recorded as failed with its error and the run goes on;
-Ctrl-C records the current episode as failed (interrupted), a second Ctrl-C within 3 s stops.
+command resumes. Each record carries a fingerprint of what else changes the numbers (estimator
+path and file hash, --option values, dtype, device type, --max-steps, --seed): a rerun with
+other values runs its own episodes and gets its own table rows (tagged with the fingerprint
+id and listed under the table) instead of resuming old ones. A crashed episode is recorded as
+failed with its error and the run goes on; Ctrl-C records the current episode as interrupted
+(left out of the numbers, counted in the table, rerun on resume), a second Ctrl-C within 3 s
+stops. Every episode is seeded from (--seed, suite, task, trial), so shards and resumed runs
+draw what one unsharded run draws.
+
+--save-frames DIR writes, per episode, DIR/NAME/step_XXXX.png (XXXX: the control step of the
+query), the animation DIR/NAME.gif and the sheet DIR/NAME_sheet.png; vanilla episodes get the
+plain frames (with the JND heatmap when --estimator is given).
 """
 
 from __future__ import annotations
@@ -47,15 +57,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--estimator", default=None, help="estimator .safetensors; '{suite}' expands as in --model")
     ap.add_argument("--seed", type=int, default=protocol.EVAL_SEED)
     ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
-    ap.add_argument("--dtype", default="auto", help="auto (bfloat16 on GPU, float32 on CPU) | float32 | bfloat16")
+    ap.add_argument("--dtype", default="auto", help="auto (real checkpoints: bfloat16 on GPU, float32 on CPU; "
+                    "the tiny models stay float32 on GPU too) | float32 | bfloat16")
     ap.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many policy steps")
     ap.add_argument("--out", type=Path, default=Path("out/libero"), help="directory for records and tables")
     ap.add_argument("--shard", default=None, help="i/n: run every n-th (task, trial) pair from i "
                     "(default under accelerate launch: its rank and world size)")
     ap.add_argument("--merge", action="store_true", help="only merge OUT's shard records into results.json/.md")
-    ap.add_argument("--save-frames", type=Path, default=None, help="write per-step overlays and one GIF per episode")
-    ap.add_argument("--save-every", type=int, default=1, help="with --save-frames: every k-th query")
-    ap.add_argument("--retry-errors", action="store_true", help="rerun episodes recorded with an error")
+    ap.add_argument("--save-frames", type=Path, default=None,
+                    help="write per-step overlays, one GIF and one heatmap sheet per episode")
+    ap.add_argument("--save-every", type=int, default=1,
+                    help="with --save-frames: every k-th control step (a query is drawn when its action chunk "
+                    "covers a multiple of k)")
+    ap.add_argument("--retry-errors", action="store_true",
+                    help="rerun episodes recorded with an error (interrupted ones always rerun)")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--threads", type=int, default=None,
                     help="torch CPU threads (default on CPU: 1, the renderer shares the cores)")

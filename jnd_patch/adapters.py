@@ -9,8 +9,9 @@ or a local checkpoint directory, and returns a :class:`Policy` whose ``model`` i
 
 Real checkpoints follow the public evaluation code (``openvla/openvla``
 ``experiments/robot/openvla_utils.py`` and ``moojink/openvla-oft`` of the same name):
-``AutoProcessor`` / ``AutoModelForVision2Seq`` with ``trust_remote_code=True``, bf16 on CUDA;
-OFT adds ``set_num_images_in_input(2)``, ``dataset_statistics.json``, the
+``AutoProcessor`` / ``AutoModelForVision2Seq`` with ``trust_remote_code=True``, bf16 on CUDA,
+``dataset_statistics.json`` of a local directory into ``norm_stats``; OFT adds
+``set_num_images_in_input(2)``, ``dataset_statistics.json`` (hub too), the
 ``action_head--*_checkpoint.pt`` (L1 regression) and ``proprio_projector--*_checkpoint.pt``
 files (``torch.load(weights_only=True)``, DDP ``module.`` prefixes stripped), and needs the
 ``openvla-oft`` code (``prismatic``) plus its transformers fork for bidirectional attention.
@@ -90,6 +91,19 @@ class Policy:
     inputs_fn: InputsFn = field(repr=False)
     predictor: Predictor = field(repr=False)
     prompt_ids: Callable[[str], list[int]] = field(repr=False)
+    rebind: Callable[[str | None], Policy] | None = field(default=None, repr=False)  # real checkpoints
+
+    def for_suite(self, suite: str | None = None, unnorm_key: str | None = None) -> Policy:
+        """This policy with the dataset statistics of ``suite`` (or ``unnorm_key``): the same model,
+        no reload. A checkpoint trained on several suites un-normalises actions (and OFT's proprio)
+        with the statistics of the suite being evaluated, as the public evaluation sets
+        ``unnorm_key = task_suite_name``. The tiny models have no statistics: they return themselves.
+        """
+        if suite is not None and suite not in SUITES:
+            raise JNDPatchError(f"unknown suite {suite!r}; use one of {SUITES}")
+        if self.rebind is None:
+            return self
+        return self.rebind(unnorm_key or suite)
 
     def predict(self, images: list[np.ndarray], instruction: str, proprio: np.ndarray | None = None) -> np.ndarray:
         """``images``: uint8 (224, 224, 3) frames after the LIBERO preprocessing, primary first.
@@ -262,7 +276,9 @@ def load_policy(name: str, *, device: str | torch.device = "cpu", dtype: str | t
     """Load ``name`` (see module docstring) as a :class:`Policy`.
 
     ``suite`` (one of ``SUITES``) picks the dataset statistics of a multi-suite checkpoint
-    (default: the suite the checkpoint was fine-tuned on); ``unnorm_key`` overrides it.
+    (default: the suite the checkpoint was fine-tuned on); ``unnorm_key`` overrides it;
+    ``Policy.for_suite`` switches them later without reloading. Hub, network and file
+    failures are raised as JNDPatchError naming the checkpoint and the fix.
     ``seed`` only seeds the tiny models' random weights.
     """
     if suite is not None and suite not in SUITES:
@@ -306,17 +322,19 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
     oft = family == "oft"
     heads = _import_oft_code() if oft else {}
     from PIL import Image
-    from transformers import AutoModelForVision2Seq, AutoProcessor
 
-    processor = AutoProcessor.from_pretrained(name, trust_remote_code=True)
-    vla = AutoModelForVision2Seq.from_pretrained(name, torch_dtype=dtype, low_cpu_mem_usage=True,
-                                                 trust_remote_code=True)
+    AutoProcessor, AutoModelForVision2Seq = _auto_classes()
+    processor = _from_hub(name, "the processor", lambda: AutoProcessor.from_pretrained(name, trust_remote_code=True))
+    vla = _from_hub(name, "the model", lambda: AutoModelForVision2Seq.from_pretrained(
+        name, torch_dtype=dtype, low_cpu_mem_usage=True, trust_remote_code=True))
+    # Statistics next to the weights replace the config's (openvla_utils.py: local dirs for OpenVLA; OFT always).
+    local = Path(name).expanduser().is_dir()
+    stats = _checkpoint_file(name, "dataset_statistics.json", required=False) if oft or local else None
+    if stats is not None:
+        vla.norm_stats = json.loads(Path(stats).read_text())
     action_head = proprio_projector = None
     if oft:
         vla.vision_backbone.set_num_images_in_input(2)
-        stats = _checkpoint_file(name, "dataset_statistics.json", required=False)
-        if stats is not None:
-            vla.norm_stats = json.loads(Path(stats).read_text())
         llm_dim = vla.config.text_config.hidden_size
         action_head = heads["L1RegressionActionHead"](input_dim=llm_dim, hidden_dim=llm_dim,
                                                       action_dim=heads["ACTION_DIM"])
@@ -328,36 +346,49 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
                                              action_slots=heads["NUM_ACTIONS_CHUNK"] * heads["ACTION_DIM"]))
         _warn_if_causal()
     vla = vla.to(device).eval()
-    unnorm = resolve_unnorm_key(vla.norm_stats, key)
     layout = resolve_model(vla, None).layout
-
-    def inputs_fn(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> dict[str, Any]:
-        text = prompt(instruction)
-        views = [processor(text, Image.fromarray(img).convert("RGB")).to(device, dtype=dtype) for img in images]
-        inputs = dict(views[0])
-        inputs["pixel_values"] = torch.cat([v["pixel_values"] for v in views], dim=1)  # OFT: primary, wrist
-        if oft:
-            state = normalize_proprio(proprio, vla.norm_stats[unnorm]["proprio"])
-            inputs["proprio"] = torch.as_tensor(state, dtype=torch.float32, device=device)[None]
-        return inputs
-
-    @torch.no_grad()
-    def predictor(inputs: dict[str, Any]) -> np.ndarray:
-        if not oft:
-            return vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False)
-        inputs = dict(inputs)
-        state = inputs.pop("proprio")[0].float().cpu().numpy()  # OFT's own code takes the numpy state
-        actions, _ = vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False, proprio=state,
-                                        proprio_projector=proprio_projector, action_head=action_head)
-        return actions
 
     def ids(instruction: str) -> list[int]:
         out = processor.tokenizer(prompt(instruction))["input_ids"]
         return out[:-1] if out and out[-1] == EMPTY_TOKEN else out
 
-    return Policy(name=name, family=family, model=vla, layout=layout, views=layout.views,
-                  chunk=layout.action_slots // ACTION_DIM if oft else 1, uses_proprio=oft, unnorm_key=unnorm,
-                  device=device, dtype=dtype, inputs_fn=inputs_fn, predictor=predictor, prompt_ids=ids)
+    def bind(key: str | None) -> Policy:
+        """The policy un-normalising with statistics ``key`` (``Policy.for_suite`` rebinds)."""
+        unnorm = resolve_unnorm_key(vla.norm_stats, key)
+
+        def inputs_fn(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> dict[str, Any]:
+            text = prompt(instruction)
+            views = [processor(text, Image.fromarray(img).convert("RGB")).to(device, dtype=dtype) for img in images]
+            inputs = dict(views[0])
+            inputs["pixel_values"] = torch.cat([v["pixel_values"] for v in views], dim=1)  # OFT: primary, wrist
+            if oft:
+                state = normalize_proprio(proprio, vla.norm_stats[unnorm]["proprio"])
+                inputs["proprio"] = torch.as_tensor(state, dtype=torch.float32, device=device)[None]
+            return inputs
+
+        @torch.no_grad()
+        def predictor(inputs: dict[str, Any]) -> np.ndarray:
+            if not oft:
+                return vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False)
+            inputs = dict(inputs)
+            state = inputs.pop("proprio")[0].float().cpu().numpy()  # OFT's own code takes the numpy state
+            actions, _ = vla.predict_action(**inputs, unnorm_key=unnorm, do_sample=False, proprio=state,
+                                            proprio_projector=proprio_projector, action_head=action_head)
+            return actions
+
+        return Policy(name=name, family=family, model=vla, layout=layout, views=layout.views,
+                      chunk=layout.action_slots // ACTION_DIM if oft else 1, uses_proprio=oft, unnorm_key=unnorm,
+                      device=device, dtype=dtype, inputs_fn=inputs_fn, predictor=predictor, prompt_ids=ids,
+                      rebind=bind)
+
+    return bind(key)
+
+
+def _auto_classes() -> tuple[Any, Any]:
+    """``(AutoProcessor, AutoModelForVision2Seq)`` of transformers <= 4.49 (OpenVLA's remote code)."""
+    from transformers import AutoModelForVision2Seq, AutoProcessor
+
+    return AutoProcessor, AutoModelForVision2Seq
 
 
 def _import_oft_code() -> dict[str, Any]:
@@ -376,8 +407,39 @@ def _import_oft_code() -> dict[str, Any]:
                 ACTION_DIM=OFT_ACTION_DIM, NUM_ACTIONS_CHUNK=NUM_ACTIONS_CHUNK, PROPRIO_DIM=OFT_PROPRIO_DIM)
 
 
+def _hub_errors() -> tuple[type[BaseException], ...]:
+    """What a failed download / hub lookup raises, across huggingface_hub 0.x (requests) and 1.x+ (httpx)."""
+    from huggingface_hub.errors import EntryNotFoundError, HfHubHTTPError
+
+    errors: list[type[BaseException]] = [OSError, HfHubHTTPError, EntryNotFoundError]
+    try:
+        import httpx
+
+        errors.append(httpx.HTTPError)
+    except ImportError:
+        pass
+    return tuple(errors)
+
+
+def _hub_failure(name: str, what: str, exc: BaseException) -> JNDPatchError:
+    return JNDPatchError(
+        f"cannot load {what} of checkpoint {name!r} ({type(exc).__name__}: {exc}). Check the hub id or path, "
+        "network access and HF_TOKEN (gated repos), or download it first (huggingface-cli download "
+        f"{name} --local-dir DIR) and pass DIR"
+    )
+
+
+def _from_hub(name: str, what: str, fn: Callable[[], Any]) -> Any:
+    """``fn()`` (a ``from_pretrained``); hub, network and file errors become a JNDPatchError naming the fix."""
+    try:
+        return fn()
+    except _hub_errors() as exc:
+        raise _hub_failure(name, what, exc) from exc
+
+
 def _checkpoint_file(name: str, filename: str, required: bool = True) -> str | None:
-    """A file of a local checkpoint directory or of a hub repo (downloaded to the HF cache)."""
+    """A file of a local checkpoint directory or of a hub repo (downloaded to the HF cache);
+    None when the file does not exist there and ``required`` is False."""
     path = Path(name).expanduser()
     if path.is_dir():
         file = path / filename
@@ -387,8 +449,18 @@ def _checkpoint_file(name: str, filename: str, required: bool = True) -> str | N
             raise JNDPatchError(f"{path} has no {filename}")
         return None
     from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 
-    return hf_hub_download(repo_id=name, filename=filename)
+    try:
+        return hf_hub_download(repo_id=name, filename=filename)
+    except LocalEntryNotFoundError as exc:  # offline and not cached: not "the repo lacks the file"
+        raise _hub_failure(name, filename, exc) from exc
+    except EntryNotFoundError as exc:
+        if not required:
+            return None
+        raise _hub_failure(name, filename, exc) from exc
+    except _hub_errors() as exc:
+        raise _hub_failure(name, filename, exc) from exc
 
 
 def _component_file(name: str, part: str) -> str:
@@ -423,8 +495,9 @@ def _warn_if_causal() -> None:
         x = torch.randn(1, 3, 8)
         y = x.clone()
         y[:, -1] += 1
-        first = probe(inputs_embeds=x).last_hidden_state[0, 0]
-        changed = probe(inputs_embeds=y).last_hidden_state[0, 0]
+        mask = torch.ones(1, x.shape[1], dtype=torch.long)  # OFT always passes a 2D mask
+        first = probe(inputs_embeds=x, attention_mask=mask).last_hidden_state[0, 0]
+        changed = probe(inputs_embeds=y, attention_mask=mask).last_hidden_state[0, 0]
     if torch.equal(first, changed):
         warnings.warn(
             "this transformers runs Llama attention causal, but OpenVLA-OFT was trained bidirectional: its "

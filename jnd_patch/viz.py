@@ -34,6 +34,7 @@ except ImportError as exc:  # pragma: no cover - depends on the environment
     raise ImportError("jnd_patch.viz needs Pillow: pip install 'jnd-patch[viz]' (or pip install pillow)") from exc
 
 if TYPE_CHECKING:
+    from .layout import VisualLayout
     from .patch import PatchHandle
 
 RGB = tuple[int, int, int]
@@ -406,19 +407,31 @@ def _frame_jnd_scores(handle: PatchHandle, frames: torch.Tensor, pixel_values: t
 
     Views the patch does not compress (``compress_views``) get -inf, as in ``last_step.scores``.
     """
-    est, lay = handle.estimator, handle.layout
-    if est is None or not _has_visual_features(handle.model):
-        return None
-    views = getattr(handle.settings, "compress_views", None)
-    views = tuple(range(lay.views)) if views is None else tuple(views)
-    per_view = lay.tokens_per_view
-    idx = torch.cat([torch.arange(v * per_view, (v + 1) * per_view) for v in views])
-    if est.config.num_tokens != idx.numel():
-        return None
     pv = pixel_values if pixel_values is not None else frames_to_pixel_values(frames.cpu())
-    features = visual_features(handle.model, pv)
-    scores = torch.full((lay.num_visual,), float("-inf"))
-    scores[idx] = jnd_scores(est, features[:, idx.to(features.device)], kind)
+    return frame_scores(handle.model, handle.estimator, handle.layout, pv, kind,
+                        views=getattr(handle.settings, "compress_views", None))
+
+
+def frame_scores(model: torch.nn.Module, estimator: JNDEstimator | None, layout: VisualLayout,
+                 pixel_values: torch.Tensor, kind: str = "rel",
+                 views: Sequence[int] | None = None) -> torch.Tensor | None:
+    """(N,) JND scores of one observation straight from ``estimator`` (no patch needed), ``-inf``
+    on views it does not score; None without an estimator or an OpenVLA-style model.
+
+    ``views``: the views to score (default: all, or the primary view alone when the estimator
+    was trained for one view's tokens).
+    """
+    if estimator is None or not _has_visual_features(model):
+        return None
+    per_view = layout.tokens_per_view
+    if views is None:
+        views = range(layout.views) if estimator.config.num_tokens != per_view else (0,)
+    idx = torch.cat([torch.arange(v * per_view, (v + 1) * per_view) for v in views])
+    if estimator.config.num_tokens != idx.numel():
+        return None
+    features = visual_features(model, pixel_values)
+    scores = torch.full((layout.num_visual,), float("-inf"))
+    scores[idx] = jnd_scores(estimator, features[:, idx.to(features.device)], kind)
     return scores
 
 
@@ -434,58 +447,96 @@ _SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._=+-]*$")
 
 
 class EpisodeRecorder:
-    """Collects ``render_step`` pictures of every ``every``-th step of one episode at a time.
+    """Collects pictures of every ``every``-th control step of one episode at a time.
 
-    ``add`` renders (nothing at all on the skipped steps) and keeps the PNG bytes in memory;
-    ``finish(name)`` writes ``out_dir/name/step_XXXX.png`` and the animated ``out_dir/name.gif``,
-    then starts over for the next episode. Nothing touches the disk before ``finish``.
+    ``add`` (a patched step: ``render_step``) and ``add_frames`` (an unpatched one: the frames,
+    and the JND heatmap when scores are given) render only on due steps (nothing at all on
+    the others) and keep the PNG bytes in memory. A query whose action chunk covers control
+    steps ``step .. step + span - 1`` is due when one of them is a multiple of ``every``, so
+    ``every`` counts control steps for chunked policies too (OFT: 8 per query).
+    ``finish(name)`` writes ``out_dir/name/step_XXXX.png`` (XXXX: the query's control step),
+    the animated ``out_dir/name.gif`` and the sheet ``out_dir/name_sheet.png`` (up to
+    ``sheet_max`` evenly spaced steps at half size, via :func:`tile`), then starts over for
+    the next episode, also when writing fails. Nothing touches the disk before ``finish``.
     """
 
-    def __init__(self, out_dir: str | Path, every: int = 1, *, fps: float = 5.0, scale: int = 2) -> None:
+    def __init__(self, out_dir: str | Path, every: int = 1, *, fps: float = 5.0, scale: int = 2,
+                 sheet_max: int = 16) -> None:
         if not isinstance(every, int) or every < 1:
             raise JNDPatchError(f"every must be a positive int (render every k-th step), got {every!r}")
         if not fps > 0:
             raise JNDPatchError(f"fps must be positive, got {fps!r}")
-        self.out_dir, self.every, self.fps, self.scale = Path(out_dir), every, fps, scale
+        if not isinstance(sheet_max, int) or sheet_max < 1:
+            raise JNDPatchError(f"sheet_max must be a positive int, got {sheet_max!r}")
+        self.out_dir, self.every, self.fps, self.scale, self.sheet_max = Path(out_dir), every, fps, scale, sheet_max
+        self.last_sheet: Path | None = None
         self._pngs: list[tuple[int, bytes]] = []
 
-    def add(self, handle: PatchHandle, step: int, pixel_values: torch.Tensor | None = None) -> bool:
-        """Render control step ``step`` (0-based) if it is a multiple of ``every``; True if it was."""
-        if step % self.every:
-            return False
+    def due(self, step: int, span: int = 1) -> bool:
+        """Whether a query at control step ``step`` whose actions cover ``span`` steps is drawn."""
+        return (step + self.every - 1) // self.every * self.every < step + max(1, span)
+
+    def _keep(self, step: int, image: Image.Image) -> None:
         buf = io.BytesIO()
-        render_step(handle, pixel_values, scale=self.scale).save(buf, format="PNG")
+        image.save(buf, format="PNG")
         self._pngs.append((step, buf.getvalue()))
+
+    def add(self, handle: PatchHandle, step: int, pixel_values: torch.Tensor | None = None, *, span: int = 1) -> bool:
+        """Render the patched control step ``step`` (0-based) if due; True if it was."""
+        if not self.due(step, span):
+            return False
+        self._keep(step, render_step(handle, pixel_values, scale=self.scale))
+        return True
+
+    def add_frames(self, frames: torch.Tensor, step: int, *, grid: Sequence[int] = (16, 16),
+                   scores: torch.Tensor | None = None, title: str = "", span: int = 1) -> bool:
+        """Render an unpatched step: ``frames`` (views, 3, H, W) in [0, 1], under them the
+        heatmap of ``scores`` (e.g. :func:`frame_scores`) when given; True if it was due."""
+        if not self.due(step, span):
+            return False
+        self._keep(step, step_image(frames, scores, grid, title=title or f"step {step}", scale=self.scale))
         return True
 
     def __len__(self) -> int:
         return len(self._pngs)
 
     def finish(self, name: str) -> Path:
-        """Write this episode's PNGs and animation under ``name``; returns the animation's path."""
-        if not _SAFE_NAME.match(name or ""):
-            raise JNDPatchError(
-                f"episode name {name!r} must be a plain file name (letters, digits, . _ = + -), "
-                "e.g. 'libero_spatial_t0_trial3_strict_guarded_0.6_jnd_success'"
-            )
-        if not self._pngs:
-            raise JNDPatchError("EpisodeRecorder.finish: no step was recorded (call add(handle, step) each step)")
-        episode_dir = self.out_dir / name
-        episode_dir.mkdir(parents=True, exist_ok=True)
-        for step, data in self._pngs:
-            (episode_dir / f"step_{step:04d}.png").write_bytes(data)
-        pictures = [Image.open(io.BytesIO(data)).convert("RGB") for _, data in self._pngs]
-        size = (max(p.width for p in pictures), max(p.height for p in pictures))  # titles may wrap differently
-        first, *rest = [_pad(p, size) for p in pictures]
-        animation = self.out_dir / f"{name}.gif"
-        first.save(animation, save_all=True, append_images=rest, duration=round(1000 / self.fps), loop=0)
-        self._pngs = []
-        return animation
+        """Write this episode's PNGs, animation and sheet under ``name``; returns the animation's path."""
+        try:
+            if not _SAFE_NAME.match(name or ""):
+                raise JNDPatchError(
+                    f"episode name {name!r} must be a plain file name (letters, digits, . _ = + -), "
+                    "e.g. 'libero_spatial_t0_trial3_strict_guarded_0.6_jnd_success'"
+                )
+            if not self._pngs:
+                raise JNDPatchError("EpisodeRecorder.finish: no step was recorded (call add(handle, step) each step)")
+            episode_dir = self.out_dir / name
+            episode_dir.mkdir(parents=True, exist_ok=True)
+            for step, data in self._pngs:
+                (episode_dir / f"step_{step:04d}.png").write_bytes(data)
+            pictures = [Image.open(io.BytesIO(data)).convert("RGB") for _, data in self._pngs]
+            size = (max(p.width for p in pictures), max(p.height for p in pictures))  # titles may wrap differently
+            first, *rest = [_pad(p, size) for p in pictures]
+            animation = self.out_dir / f"{name}.gif"
+            first.save(animation, save_all=True, append_images=rest, duration=round(1000 / self.fps), loop=0)
+            self.last_sheet = self._sheet(name, pictures)
+            return animation
+        finally:
+            self._pngs = []
+
+    def _sheet(self, name: str, pictures: list[Image.Image]) -> Path:
+        picks = np.unique(np.linspace(0, len(pictures) - 1, min(len(pictures), self.sheet_max)).round().astype(int))
+        small = [pictures[i].reduce(2) if min(pictures[i].size) >= 2 else pictures[i] for i in picks]
+        steps = [self._pngs[i][0] for i in picks]
+        path = self.out_dir / f"{name}_sheet.png"
+        tile(small, 4, f"{name}: control steps {', '.join(map(str, steps))}").save(path)
+        return path
 
 
 __all__ = [
     "EpisodeRecorder",
     "colorize",
+    "frame_scores",
     "heatmap_image",
     "heatmap_values",
     "jnd_scores",

@@ -247,3 +247,91 @@ def test_component_state_loads_into_oft_shaped_head(tmp_path):
 def test_stock_transformers_warns_for_oft():
     with pytest.warns(UserWarning, match="trained bidirectional"):
         ad._warn_if_causal()
+
+
+# ---- the real-checkpoint path, on stand-ins for the hub classes --------------------------------
+class _FakeBatch(dict):
+    def to(self, device, dtype=None):
+        return _FakeBatch({k: v.to(device) if k == "input_ids" else v.to(device, dtype) for k, v in self.items()})
+
+
+class _FakeProcessor:
+    """What OpenVLA's processor returns for (prompt, image), with the toy tokenizer."""
+
+    def __call__(self, text, image):
+        rgb = torch.from_numpy(np.array(image)).permute(2, 0, 1).float()[None] / 255.0
+        return _FakeBatch(input_ids=torch.tensor([ad.toy_prompt_ids(TASK)]), pixel_values=frames_to_pixel_values(rgb))
+
+    def tokenizer(self, text):
+        return {"input_ids": ad.toy_prompt_ids(TASK)}
+
+
+def _fake_hub(monkeypatch, processor_error: Exception | None = None) -> list[str]:
+    """Stand-ins for AutoProcessor / AutoModelForVision2Seq; returns the unnorm_keys predict_action got."""
+    from jnd_patch.tiny import TinyOpenVLA
+
+    used: list[str] = []
+
+    class FakeVLA(TinyOpenVLA):
+        def predict_action(self, input_ids, pixel_values, unnorm_key, do_sample, **kw):
+            used.append(unnorm_key)
+            return np.zeros(7)
+
+    class AutoProcessor:
+        @staticmethod
+        def from_pretrained(name, **kw):
+            if processor_error is not None:
+                raise processor_error
+            return _FakeProcessor()
+
+    class AutoModelForVision2Seq:
+        @staticmethod
+        def from_pretrained(name, **kw):
+            vla = FakeVLA(seed=0)
+            vla.norm_stats = {"bridge_orig": {}}  # the config's statistics: not LIBERO's
+            return vla
+
+    monkeypatch.setattr(compat, "VERSION", Version("4.40.1"))
+    monkeypatch.setattr(ad, "_auto_classes", lambda: (AutoProcessor, AutoModelForVision2Seq))
+    return used
+
+
+def test_local_openvla_dir_reads_its_dataset_statistics_and_switches_suites(monkeypatch, tmp_path):
+    used = _fake_hub(monkeypatch)
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "openvla"}))
+    (tmp_path / "dataset_statistics.json").write_text(json.dumps({"libero_spatial": {}, "libero_goal_no_noops": {}}))
+    policy = ad.load_policy(str(tmp_path), suite="libero_spatial")
+    assert policy.unnorm_key == "libero_spatial" and policy.family == "openvla"
+    goal = policy.for_suite("libero_goal")  # one checkpoint, another suite: no reload
+    assert goal.model is policy.model and goal.unnorm_key == "libero_goal_no_noops"
+    policy.predict(images(1), TASK)
+    goal.predict(images(1), TASK)
+    assert used == ["libero_spatial", "libero_goal_no_noops"]
+    with pytest.raises(JNDPatchError, match="no dataset statistics 'libero_10'"):
+        policy.for_suite("libero_10")
+    tiny = ad.load_policy("tiny")
+    assert tiny.for_suite("libero_10") is tiny  # no statistics to switch
+
+
+def test_hub_failures_name_the_checkpoint_and_the_fix(monkeypatch):
+    import huggingface_hub
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+    def missing(**kw):
+        raise EntryNotFoundError("404: no such file")
+
+    monkeypatch.setattr(huggingface_hub, "hf_hub_download", missing)
+    assert ad._checkpoint_file("org/ckpt", "dataset_statistics.json", required=False) is None
+    with pytest.raises(JNDPatchError, match=r"dataset_statistics.json of checkpoint 'org/ckpt'.*huggingface-cli"):
+        ad._checkpoint_file("org/ckpt", "dataset_statistics.json")
+    for error in (LocalEntryNotFoundError("offline and not cached"), OSError("connection refused")):
+        def failing(error=error, **kw):
+            raise error
+
+        monkeypatch.setattr(huggingface_hub, "hf_hub_download", failing)
+        with pytest.raises(JNDPatchError, match="checkpoint 'org/ckpt'"):  # not silently "absent"
+            ad._checkpoint_file("org/ckpt", "dataset_statistics.json", required=False)
+    _fake_hub(monkeypatch, processor_error=OSError("We couldn't connect to 'https://huggingface.co'"))
+    with pytest.raises(JNDPatchError, match=r"processor of checkpoint 'openvla/openvla-7b-finetuned-libero-10'.*"
+                                            r"couldn't connect.*--local-dir"):
+        ad.load_policy("openvla/openvla-7b-finetuned-libero-10")

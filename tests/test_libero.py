@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -25,7 +26,9 @@ from jnd_patch.libero.run import (
     _StopRun,
     check_config,
     expand,
+    merge_results,
     run_episode,
+    run_rollouts,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,16 +123,21 @@ class FakeEnv:
 
 
 class FakeTask:
-    suite, task_id, name, instruction, max_steps = "libero_spatial", 0, "fake", "put the bowl on the plate", 220
+    name, instruction, max_steps = "fake", "put the bowl on the plate", 220
 
-    def __init__(self, done_at: int | None = None) -> None:
+    def __init__(self, done_at: int | None = None, task_id: int = 0, suite: str = "libero_spatial",
+                 num_trials: int = 50) -> None:
         self._env = FakeEnv(done_at)
         self.closed = 0
+        self.suite, self.task_id, self.num_trials = suite, task_id, num_trials
+        self.sent: dict[int, list[list[list[float]]]] = {}  # trial -> the actions of each episode
 
     def env(self) -> FakeEnv:
         return self._env
 
     def reset(self, trial: int) -> dict:
+        self._env.actions = []
+        self.sent.setdefault(trial, []).append(self._env.actions)
         return self._env.obs()
 
     def close(self) -> None:
@@ -199,11 +207,12 @@ def test_records_resume_and_survive_a_torn_line(tmp_path):
     records.append_record(path, {"key": "a", "v": 1})
     records.append_record(path, {"key": "b", "v": 1})
     records.append_record(records.shard_file(tmp_path, (1, 2)), {"key": "a", "v": 2})  # a retried episode
+    records.append_record(records.shard_file(tmp_path, (0, 1)), {"key": "b", "v": 3})  # unsharded --retry-errors
     with open(path, "a") as f:
         f.write('{"key": "c", "v"')  # killed mid-write
     with pytest.warns(UserWarning, match="unreadable line"):
         got = {r["key"]: r["v"] for r in records.read_records(tmp_path)}
-    assert got == {"a": 2, "b": 1}
+    assert got == {"a": 2, "b": 3}  # the newest record wins, whatever file name sorts first
 
 
 def _record(policy, ratio, ranker, suite, success, latency, rel, achieved=0.0, chunk=1, error=None):
@@ -232,6 +241,8 @@ def test_tables_in_the_papers_layout(tmp_path):
     assert rnd["delta_accuracy"] == 25.0 and cache["delta_accuracy"] == 0.0 and rnd["delta_latency_ms"] == -30.0
     assert rnd["tflops"] == pytest.approx(0.8) and rnd["relative_flops"] == pytest.approx(0.4)
     assert rnd["achieved_ratio"] == pytest.approx(0.6)
+    short = tables.row_warnings(tables.summarize(recs))  # random has 3 episodes, the others 2
+    assert len(short) == 2 and all("has 2 episode(s), other rows up to 3" in w for w in short)
     text = tables.markdown(tables.summarize(recs))
     assert tables.TINY_WARNING in text and "wall clock" in text
     lines = text.splitlines()
@@ -275,6 +286,33 @@ def test_matching_estimator_is_used_and_unknown_checkpoints_are_refused(tmp_path
         Rollout(RolloutConfig(model="someone/not-a-vla", rankers=["random"])).load("libero_spatial")
 
 
+def test_model_free_checks_run_before_any_model_loads(tmp_path):
+    def loader(*args, **kwargs):
+        raise AssertionError("a model was loaded before the flags were checked")
+
+    for cfg, message in [
+        (RolloutConfig(rankers=["random"], ratios=[1.5]), "ratio must be in"),
+        (RolloutConfig(rankers=["nope"]), "unknown ranker 'nope'"),
+        (RolloutConfig(policies=["fancy"], rankers=["random"]), "unknown policy 'fancy'"),
+        (RolloutConfig(rankers=["random"], options={"tau": "high", "bogus": 1}), r"unknown option\(s\) \['bogus'\]"),
+        (RolloutConfig(estimator=str(tmp_path / "{suite}.safetensors")), "libero-spatial.safetensors does not exist"),
+    ]:
+        with pytest.raises(JNDPatchError, match=message):
+            Rollout(cfg, loader)
+
+
+def test_achieved_ratio_is_over_the_compressible_tokens():
+    from types import SimpleNamespace
+
+    from jnd_patch.libero.metrics import query_stats
+
+    both = SimpleNamespace(relative_flops=0.7, pruned=0, reused={2: 100, 6: 154}, num_visual=512, compressible=512)
+    primary = SimpleNamespace(relative_flops=0.8, pruned=154, reused={}, num_visual=512, compressible=256)
+    assert query_stats(both, 1.0, 1e12).achieved == pytest.approx(154 / 512)
+    assert query_stats(primary, 1.0, 1e12).achieved == pytest.approx(154 / 256)  # compress_views=(0,)
+    assert query_stats(None, 1.0, 1e12).achieved == 0.0
+
+
 def test_a_crash_and_a_ctrl_c_are_recorded_and_the_run_goes_on(tmp_path, monkeypatch):
     rollout = Rollout(RolloutConfig(policies=["none"], out=tmp_path))
     loaded = rollout.load("libero_spatial")
@@ -290,8 +328,14 @@ def test_a_crash_and_a_ctrl_c_are_recorded_and_the_run_goes_on(tmp_path, monkeyp
     rollout._episode(loaded, task, 1, vanilla, None)
     recs = sorted(records.read_records(tmp_path), key=lambda r: r["trial"])
     assert [r["success"] for r in recs] == [False, False] and task.closed == 2
-    assert recs[0]["error"].startswith("RuntimeError: simulator fell over")
-    assert recs[1]["error"].startswith("KeyboardInterrupt")
+    assert recs[0]["error"].startswith("RuntimeError: simulator fell over") and not recs[0]["interrupted"]
+    assert recs[1]["error"].startswith("KeyboardInterrupt") and recs[1]["interrupted"]
+    done = {r["key"]: r for r in recs}
+    assert not rollout._needed(done, task, 0, vanilla)  # a crash is a result (rerun with --retry-errors)
+    assert rollout._needed(done, task, 1, vanilla)  # an interrupted episode always reruns
+    (row,) = tables.summarize(recs)
+    assert row["episodes"] == {"libero_spatial": 1} and row["interrupted"] == 1 and row["errors"] == 1
+    assert "| Interrupted |" in tables.markdown([row])
 
     def ctrl_c(*args, **kwargs):
         raise KeyboardInterrupt
@@ -313,13 +357,144 @@ def test_settings_sweep_and_suite_templates():
     assert EpisodeResult().queries == [] and not EpisodeResult().success
 
 
+# ---- whole runs on scripted tasks ------------------------------------------------------------
+def _fake_suites(monkeypatch, tasks_per_suite: int = 2, trials: int = 2) -> dict[str, list[FakeTask]]:
+    """``load_tasks`` -> scripted tasks (fresh ones per call, as the real loader creates them)."""
+    made: dict[str, list[FakeTask]] = {}
+
+    def load_tasks(suite, task_ids=None):
+        ids = range(tasks_per_suite) if task_ids is None else task_ids
+        made[suite] = made.get(suite, []) + [FakeTask(task_id=i, suite=suite, num_trials=trials) for i in ids]
+        return made[suite][-len(ids):]
+
+    monkeypatch.setattr("jnd_patch.libero.run.load_tasks", load_tasks)
+    return made
+
+
+def _sent(made: dict[str, list[FakeTask]]) -> dict[tuple, list]:
+    return {(t.suite, t.task_id, trial): eps for ts in made.values() for t in ts for trial, eps in t.sent.items()}
+
+
+_SAME = ("key", "success", "steps", "queries", "relative_flops", "achieved", "episode_seed", "fingerprint")
+
+
+def test_shards_and_merge_equal_one_unsharded_run(tmp_path, monkeypatch, capsys):
+    base = dict(model="tiny-oft", trials=2, policies=["strict_guarded"], rankers=["random"], max_steps=16,
+                progress=False)
+    made = _fake_suites(monkeypatch)
+    run_rollouts(RolloutConfig(out=tmp_path / "one", **base))
+    one, sent_one = records.read_records(tmp_path / "one"), _sent(made)
+    made.clear()
+    for i in range(2):
+        run_rollouts(RolloutConfig(out=tmp_path / "sharded", shard=(i, 2), **base))
+    capsys.readouterr()
+    rows, _ = merge_results(tmp_path / "sharded")
+    assert "warning" not in capsys.readouterr().out
+    sharded = records.read_records(tmp_path / "sharded")
+    assert len(one) == len(sharded) == 4 and _sent(made) == sent_one  # the same actions, draw for draw
+    by_key = {r["key"]: r for r in sharded}
+    assert all({k: r[k] for k in _SAME} == {k: by_key[r["key"]][k] for k in _SAME} for r in one)
+    numbers = ("success", "episodes", "queries", "tflops", "relative_flops", "achieved_ratio", "row_id")
+    assert [{k: r[k] for k in numbers} for r in rows] == [{k: r[k] for k in numbers} for r in tables.summarize(one)]
+    (tmp_path / "sharded" / "episodes.shard1of2.jsonl").unlink()
+    merge_results(tmp_path / "sharded")
+    assert "episodes.shard1of2.jsonl is missing" in capsys.readouterr().out
+
+
+def test_other_settings_do_not_resume_old_records(tmp_path, monkeypatch, capsys):
+    _fake_suites(monkeypatch, tasks_per_suite=1, trials=1)
+    base = dict(model="tiny", trials=1, policies=["none", "strict_guarded"], rankers=["random"], max_steps=3,
+                out=tmp_path, progress=False)
+    run_rollouts(RolloutConfig(**base))
+    run_rollouts(RolloutConfig(**base, options={"k_stable": 100}))  # another --option: its own episodes
+    run_rollouts(RolloutConfig(**base, options={"k_stable": 100}))  # the same again: resumed, nothing reruns
+    recs = records.read_records(tmp_path)
+    assert len(recs) == 3 and len(set((tmp_path / "episodes.jsonl").read_text().splitlines())) == 3
+    rows = {json.dumps(r["setting"].get("options")): r for r in tables.summarize(recs)}
+    assert sorted(rows) == ['null', '{"k_stable": "100"}', '{}'] and rows["null"]["policy"] == "none"
+    van, plain, k100 = rows["null"], rows["{}"], rows['{"k_stable": "100"}']
+    text = tables.markdown(list(rows.values()))
+    assert f"| random [{k100['row_id']}] |" in text and "k_stable" in text.split("Settings of the tagged rows")[1]
+    assert plain["row_id"] != k100["row_id"] and plain["base_id"] == k100["base_id"] == van["base_id"]
+    assert k100["delta_latency_ms"] is not None  # still compared with the same vanilla row
+    run_rollouts(RolloutConfig(**{**base, "max_steps": 2}))  # another step limit: vanilla reruns too
+    assert len(records.read_records(tmp_path)) == 5
+    capsys.readouterr()
+    merge_results(tmp_path)
+    assert "has 0 episode(s)" not in capsys.readouterr().out
+
+
+def test_one_checkpoint_for_several_suites_uses_each_suites_statistics(tmp_path, monkeypatch):
+    calls = []
+
+    def loader(name, *, device, dtype, suite):
+        calls.append((name, suite))
+        policy = load_policy("tiny")
+
+        def bind(key):
+            return replace(policy, unnorm_key=key, rebind=bind)
+
+        return bind(suite)
+
+    _fake_suites(monkeypatch, tasks_per_suite=1, trials=1)
+    cfg = RolloutConfig(model="multi", suites=["libero_spatial", "libero_goal"], trials=1, policies=["none"],
+                        max_steps=2, out=tmp_path, progress=False)
+    run_rollouts(cfg, loader)
+    recs = sorted(records.read_records(tmp_path), key=lambda r: r["suite"])
+    assert calls == [("multi", "libero_spatial")]  # loaded once
+    assert [(r["suite"], r["unnorm_key"]) for r in recs] == [("libero_goal", "libero_goal"),
+                                                             ("libero_spatial", "libero_spatial")]
+
+
+def test_a_new_checkpoint_loads_after_the_previous_one_is_freed(tmp_path, monkeypatch):
+    import weakref
+
+    previous: list[weakref.ref] = []
+
+    def loader(name, *, device, dtype, suite):
+        assert all(ref() is None for ref in previous), "the previous checkpoint is still in memory"
+        policy = load_policy("tiny")
+        previous.append(weakref.ref(policy.model))
+        return policy
+
+    _fake_suites(monkeypatch, tasks_per_suite=1, trials=1)
+    cfg = RolloutConfig(model="ckpt-{suite}", suites=["libero_spatial", "libero_object", "libero_goal"], trials=1,
+                        policies=["none", "strict_guarded"], rankers=["vla_cache"], max_steps=2, out=tmp_path,
+                        progress=False)
+    run_rollouts(cfg, loader)
+    assert len(previous) == 3 and len(records.read_records(tmp_path)) == 6
+
+
+def test_recorder_gets_control_steps_and_vanilla_episodes_are_saved(tmp_path, monkeypatch):
+    made = _fake_suites(monkeypatch, tasks_per_suite=1, trials=1)
+    est = tmp_path / "est.safetensors"
+    torch.manual_seed(0)
+    jnd_patch.save_estimator(jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=64, reduction=8, views=2,
+                                                                              backbone="openvla_oft")), est)
+    frames = tmp_path / "frames"
+    cfg = RolloutConfig(model="tiny-oft", trials=1, policies=["none", "strict_guarded"], rankers=["jnd"],
+                        estimator=str(est), max_steps=24, out=tmp_path / "run", save_frames=frames, save_every=16,
+                        progress=False)
+    run_rollouts(cfg)
+    recs = {r["policy"]: r for r in records.read_records(tmp_path / "run")}
+    for policy in ("none", "strict_guarded"):
+        gif, sheet = Path(recs[policy]["frames"]), Path(recs[policy]["sheet"])
+        assert gif.is_file() and sheet == frames / f"{gif.stem}_sheet.png" and sheet.is_file()
+        assert sorted(p.name for p in (frames / gif.stem).iterdir()) == ["step_0000.png", "step_0016.png"]
+    assert len(made["libero_spatial"][0].sent[0]) == 2
+    off = tmp_path / "off"
+    run_rollouts(RolloutConfig(**{**cfg.__dict__, "out": off, "save_frames": None}))
+    assert sorted(p.name for p in off.iterdir()) == ["episodes.jsonl", "results.json", "results.md"]
+    assert all(r["frames"] is None and r["sheet"] is None for r in records.read_records(off))
+
+
 # ---- one short real LIBERO episode, through the script --------------------------------------
 def test_real_libero_episode_through_the_script(tmp_path, capsys):
     pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'jnd-patch[libero]')")
     out, frames = tmp_path / "run", tmp_path / "frames"
     argv = ["--model", "tiny", "--suite", "libero_spatial", "--task-ids", "0", "--trials", "1", "--max-steps", "3",
             "--policy", "strict_guarded", "--ratio", "0.6", "--ranker", "vla_cache", "--out", str(out),
-            "--save-frames", str(frames), "--no-progress"]
+            "--save-frames", str(frames), "--save-every", "2", "--no-progress"]
     script = _script()
     assert script.main(argv) == 0
     (rec,) = records.read_records(out)
@@ -328,6 +503,8 @@ def test_real_libero_episode_through_the_script(tmp_path, capsys):
     assert all(a > 0 for a in rec["achieved"][1:]) and rec["random_weights"]
     gif = Path(rec["frames"])
     assert gif.is_file() and gif.name.startswith("libero_spatial_task0_trial0_strict_guarded_0.6_vla_cache_")
+    assert Path(rec["sheet"]) == frames / f"{gif.stem}_sheet.png" and Path(rec["sheet"]).is_file()
+    assert sorted(p.name for p in (frames / gif.stem).iterdir()) == ["step_0000.png", "step_0002.png"]
     md = (out / "results.md").read_text()
     assert tables.TINY_WARNING in md and "| vla_cache |" in md
     assert json.loads((out / "results.json").read_text())["rows"][0]["queries"] == 3
@@ -348,3 +525,35 @@ def test_patch_options_pass_through_the_cli(tmp_path):
     assert cfg.options == {"bogus": 1}
     with pytest.raises(JNDPatchError, match=r"unknown option\(s\) \['bogus'\]"):
         Rollout(cfg).load("libero_spatial")
+
+
+def test_real_libero_oft_episode_reads_wrist_camera_and_proprio():
+    pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'jnd-patch[libero]')")
+    from jnd_patch.libero import load_tasks
+
+    (task,) = load_tasks("libero_spatial", [0])
+    policy, seen, raw = load_policy("tiny-oft"), [], []
+    env_step = None
+    try:
+        env = task.env()
+        env_step = env.step
+
+        def step(action):  # keep the raw observations the policy's inputs come from
+            out = env_step(action)
+            raw.append(out[0])
+            return out
+
+        env.step = step
+        with jnd_patch.apply(policy.model, None, policy="strict_guarded", ratio=0.6, ranker="vla_cache") as handle:
+            result = run_episode(policy, task, 0, handle=handle, max_steps=9, on_query=seen.append)
+    finally:
+        task.close()
+    assert result.steps == 9 and [o.step for o in seen] == [0, 8] and len(result.queries) == 2  # 8-action chunks
+    assert result.queries[1].relative_flops < 1.0
+    before = [raw[protocol.WAIT_STEPS - 1], raw[protocol.WAIT_STEPS + 7]]  # the observations queried
+    for ob, obs in zip(seen, before, strict=True):
+        wrist = protocol.preprocess_image(obs[protocol.WRIST_CAMERA])
+        assert len(ob.images) == 2 and np.array_equal(ob.images[1], wrist)
+        assert not np.array_equal(ob.images[0], ob.images[1])
+        assert np.allclose(ob.proprio, protocol.proprio_state(obs)) and np.isfinite(ob.proprio).all()
+    assert not np.allclose(seen[0].proprio, seen[1].proprio)  # the arm moved

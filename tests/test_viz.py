@@ -12,6 +12,7 @@ import jnd_patch
 from jnd_patch import EstimatorConfig, JNDEstimator, JNDPatchError
 
 viz = pytest.importorskip("jnd_patch.viz")
+from jnd_patch.layout import resolve_model  # noqa: E402
 from jnd_patch.tiny import TinyOFT, frames_to_pixel_values, moving_object_frames, random_proprio  # noqa: E402
 
 SCALE = 2
@@ -243,7 +244,8 @@ def test_recorder_writes_every_kth_step_and_only_on_finish(vla, ids, estimator, 
 
     with Image.open(gif) as anim:
         assert anim.n_frames == expected
-    assert sorted(p.name for p in out.iterdir()) == sorted([gif.name, gif.stem])
+    assert sorted(p.name for p in out.iterdir()) == sorted([gif.name, gif.stem, f"{gif.stem}_sheet.png"])
+    assert recorder.last_sheet == out / f"{gif.stem}_sheet.png"
     with pytest.raises(JNDPatchError, match="no step was recorded"):
         recorder.finish("again")  # finish starts over for the next episode
 
@@ -302,7 +304,7 @@ def test_example_sheet_from_image_files(tmp_path, monkeypatch, capsys, estimator
     jnd_patch.save_estimator(estimator, est_file)
     out = tmp_path / "out" / "sheet.png"
     argv = ["heatmap_sheet.py", "--images", *map(str, files), "--estimator", str(est_file), "--out", str(out),
-            "--steps", "2"]
+            "--steps", "2", "--suite", "libero_object"]  # --suite: statistics of a multi-suite checkpoint
     monkeypatch.setattr("sys.argv", argv)
     _example().main()
     printed = capsys.readouterr().out
@@ -335,3 +337,42 @@ def test_example_sheet_from_libero_hdf5_dual_view(tmp_path, monkeypatch, capsys)
     with Image.open(out) as sheet:  # dual view: two frames per row, each two views wide
         assert sheet.width == 2 * (2 * W + viz.GAP) + viz.GAP
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([path.name, out.name])  # --steps 0: no overlays
+
+
+def test_recorder_counts_control_steps_of_action_chunks(tmp_path):
+    recorder = viz.EpisodeRecorder(tmp_path, every=10)
+    queries = list(range(0, 48, 8))  # OFT: one query per 8-action chunk
+    assert [q for q in queries if recorder.due(q, span=8)] == [0, 8, 16, 24, 40]  # chunks covering 0, 10, .., 40
+    assert [t for t in range(25) if recorder.due(t)] == [0, 10, 20]  # one action per query: every 10th step
+    assert viz.EpisodeRecorder(tmp_path, every=1).due(3, span=8)
+
+
+def test_unpatched_frames_heatmap_and_sheet(vla, estimator, tmp_path):
+    recorder = viz.EpisodeRecorder(tmp_path / "frames", every=2, scale=1)
+    frames = [jnd_patch.VisualLayout().frames(pv) for pv in moving_object_frames(5)]
+    for t, f in enumerate(frames):
+        pv = frames_to_pixel_values(f)
+        scores = viz.frame_scores(vla, estimator, resolve_model(vla, None).layout, pv)
+        assert scores.shape == (256,) and torch.isfinite(scores).all()
+        recorder.add_frames(f, t, scores=scores, title=f"step {t}")
+    assert len(recorder) == 3  # steps 0, 2, 4
+    gif = recorder.finish("vanilla_episode")
+    from PIL import Image
+
+    with Image.open(tmp_path / "frames" / "vanilla_episode" / "step_0002.png") as one, Image.open(
+            recorder.last_sheet) as sheet:
+        w = one.width // 2  # the sheet shows the steps at half size, three in a row
+        assert sheet.width == 3 * w + 2 * viz.GAP and one.height > 2 * 224  # frame above its heatmap
+    assert gif.is_file() and recorder.last_sheet.name == "vanilla_episode_sheet.png"
+    assert viz.frame_scores(vla, None, resolve_model(vla, None).layout, pv) is None  # no estimator: frames only
+
+
+def test_a_failed_finish_does_not_leak_frames_into_the_next_episode(tmp_path):
+    recorder = viz.EpisodeRecorder(tmp_path, scale=1)
+    recorder.add_frames(torch.rand(1, 3, 224, 224), 0)
+    with pytest.raises(JNDPatchError, match="plain file name"):
+        recorder.finish("../bad")
+    assert len(recorder) == 0
+    recorder.add_frames(torch.rand(1, 3, 224, 224), 7)
+    recorder.finish("next")
+    assert sorted(p.name for p in (tmp_path / "next").iterdir()) == ["step_0007.png"]

@@ -47,14 +47,20 @@ class QueryStats:
     latency_ms: float
     flops: float  # decoder prefill FLOPs of this query
     relative_flops: float
-    achieved: float  # visual tokens reused (deepest controlled layer) or pruned, over all visual tokens
+    achieved: float  # visual tokens reused (deepest controlled layer) or pruned, over the compressible ones
 
 
 def query_stats(report: StepReport | None, latency_ms: float, vanilla_flops: float) -> QueryStats:
-    """What one query cost; ``report`` is ``handle.last_step`` (None without a patch)."""
+    """What one query cost; ``report`` is ``handle.last_step`` (None without a patch).
+
+    The achieved ratio is over the visual tokens that may be compressed this step
+    (``compress_views`` x tokens per view; all visual tokens by default), the denominator the
+    asked-for ratio refers to.
+    """
     rel, achieved = 1.0, 0.0
     if report is not None:
         rel = float(report.relative_flops)
         compressed = max([report.pruned, *report.reused.values()])
-        achieved = compressed / report.num_visual if report.num_visual else 0.0
+        compressible = report.compressible
+        achieved = compressed / compressible if compressible else 0.0
     return QueryStats(latency_ms=latency_ms, flops=rel * vanilla_flops, relative_flops=rel, achieved=achieved)

@@ -1,15 +1,21 @@
 """Per-episode JSONL records: one line per finished episode, flushed at once, read back to resume.
 
 Each process appends to its own file (``episodes.jsonl``, or ``episodes.shard{i}of{n}.jsonl``
-when sharded), so shards never write the same file. A record's ``key`` names its episode
-(model, suite, task, trial, setting, seed, step limit); a later record of the same key
-supersedes an earlier one (``--retry-errors`` reruns failed-with-error episodes).
+when sharded), so shards never write the same file. A record's ``key`` names its episode:
+model, suite, task, trial, setting, and the id of its ``fingerprint`` (everything else that
+changes the numbers: estimator path and file hash, patch options, dtype, device type, step
+limit, seed), so a rerun with other settings runs its own episodes instead of "resuming"
+old ones. Of several records of one key the newest (``time_ns``) wins, whatever file it is
+in (``--retry-errors`` and interrupted episodes rerun).
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import re
+import time
 import warnings
 from pathlib import Path
 from typing import Any
@@ -17,6 +23,7 @@ from typing import Any
 from ..errors import JNDPatchError
 
 EPISODE_GLOB = "episodes*.jsonl"
+_SHARD_FILE = re.compile(r"^episodes\.shard(\d+)of(\d+)\.jsonl$")
 
 
 def parse_shard(text: str | None, env: dict[str, str] | None = None) -> tuple[int, int]:
@@ -44,14 +51,42 @@ def shard_file(out_dir: Path, shard: tuple[int, int]) -> Path:
     return out_dir / ("episodes.jsonl" if n == 1 else f"episodes.shard{i}of{n}.jsonl")
 
 
+def missing_shards(out_dir: Path) -> list[str]:
+    """Shard files a sharded run should have written but that are absent from ``out_dir``."""
+    present: dict[int, set[int]] = {}
+    for path in Path(out_dir).glob(EPISODE_GLOB):
+        m = _SHARD_FILE.match(path.name)
+        if m:
+            present.setdefault(int(m.group(2)), set()).add(int(m.group(1)))
+    return [shard_file(Path(out_dir), (i, n)).name for n, seen in sorted(present.items()) for i in range(n)
+            if i not in seen]
+
+
+def file_digest(path: str | Path) -> str:
+    """Short sha256 of a file's bytes (an estimator retrained in place gets a new fingerprint)."""
+    try:
+        data = Path(path).expanduser().read_bytes()
+    except OSError as exc:
+        raise JNDPatchError(f"cannot read {path} ({exc}); pass an existing --estimator file") from exc
+    return hashlib.sha256(data).hexdigest()[:16]
+
+
+def fingerprint_id(fingerprint: dict[str, Any]) -> str:
+    """Short stable id of a fingerprint dict (key order does not matter)."""
+    text = json.dumps(fingerprint, sort_keys=True, default=repr)
+    return hashlib.sha256(text.encode()).hexdigest()[:10]
+
+
 def episode_key(*, model: str, suite: str, task_id: int, trial: int, policy: str, ratio: float, ranker: str,
-                seed: int, max_steps: int | None) -> str:
-    return f"{model}|{suite}|{task_id}|{trial}|{policy}|{ratio:g}|{ranker}|{seed}|{max_steps or 'full'}"
+                fingerprint: dict[str, Any]) -> str:
+    return f"{model}|{suite}|{task_id}|{trial}|{policy}|{ratio:g}|{ranker}|{fingerprint_id(fingerprint)}"
 
 
 def append_record(path: Path, record: dict[str, Any]) -> None:
-    """Append one line and make it durable before the next episode starts."""
+    """Append one line (stamped with ``time_ns`` unless it has one) and make it durable before the
+    next episode starts."""
     path.parent.mkdir(parents=True, exist_ok=True)
+    record = {"time_ns": time.time_ns(), **record}
     line = json.dumps(record, sort_keys=True, allow_nan=True)
     with open(path, "a", encoding="utf-8") as f:
         f.write(line + "\n")
@@ -60,7 +95,11 @@ def append_record(path: Path, record: dict[str, Any]) -> None:
 
 
 def read_records(out_dir: Path) -> list[dict[str, Any]]:
-    """All records of all shards in ``out_dir``, the last one per key; a torn last line is skipped."""
+    """All records of all shards in ``out_dir``, the newest (``time_ns``) per key; a torn line is skipped.
+
+    Records without ``time_ns`` (older files) count as older than any stamped one; among
+    equals the later line wins.
+    """
     latest: dict[str, dict[str, Any]] = {}
     for path in sorted(Path(out_dir).glob(EPISODE_GLOB)):
         with open(path, encoding="utf-8") as f:
@@ -72,5 +111,7 @@ def read_records(out_dir: Path) -> list[dict[str, Any]]:
                 except json.JSONDecodeError:
                     warnings.warn(f"{path}:{n}: unreadable line skipped (a run stopped mid-write?)", stacklevel=2)
                     continue
-                latest[rec["key"]] = rec
+                old = latest.get(rec["key"])
+                if old is None or rec.get("time_ns", 0) >= old.get("time_ns", 0):
+                    latest[rec["key"]] = rec
     return list(latest.values())

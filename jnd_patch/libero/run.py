@@ -7,9 +7,11 @@
 
 from __future__ import annotations
 
+import gc
 import os
 import time
 import traceback
+import zlib
 from collections import deque
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -23,16 +25,26 @@ import torch
 from torch import nn
 from tqdm import tqdm
 
-from ..adapters import TINY, Policy, load_policy
+from ..adapters import TINY, Policy, load_policy, resolve_dtype
 from ..adapters import resolve_device as check_device
 from ..errors import JNDPatchError
 from ..estimators import load_estimator
-from ..patch import apply
+from ..patch import PatchSettings, apply
+from ..rankers import RANKERS
 from . import protocol
 from .env import LiberoTask, load_tasks
 from .metrics import TIMING_NAMES, QueryStats, QueryTimer, query_stats
-from .records import append_record, episode_key, owns, read_records, shard_file
-from .tables import TINY_WARNING, markdown, summarize, write_results
+from .records import (
+    append_record,
+    episode_key,
+    file_digest,
+    fingerprint_id,
+    missing_shards,
+    owns,
+    read_records,
+    shard_file,
+)
+from .tables import TINY_WARNING, markdown, row_warnings, summarize, write_results
 
 VANILLA = "none"
 
@@ -61,9 +73,16 @@ def _device_of(model: nn.Module) -> torch.device:
     return next(model.parameters()).device
 
 
+def episode_seed(seed: int, suite: str, task_id: int, trial: int) -> int:
+    """The seed of one episode, from ``(seed, suite, task, trial)`` alone: a sharded or resumed
+    run draws the same random numbers for an episode as one unsharded run."""
+    return zlib.crc32(f"{seed}|{suite}|{task_id}|{trial}".encode())
+
+
 def run_episode(policy: Policy, task: LiberoTask, trial: int, *, handle: Any = None, max_steps: int | None = None,
                 on_query: Callable[[Observation], None] | None = None, recorder: Any = None,
-                timer: QueryTimer | None = None, result: EpisodeResult | None = None) -> EpisodeResult:
+                timer: QueryTimer | None = None, result: EpisodeResult | None = None, seed: int | None = None,
+                estimator: Any = None) -> EpisodeResult:
     """Roll out trial ``trial`` of ``task`` exactly as the public evaluation does.
 
     ``task`` is a :class:`~jnd_patch.libero.env.LiberoTask` (from ``load_tasks``; its environment
@@ -99,8 +118,8 @@ def run_episode(policy: Policy, task: LiberoTask, trial: int, *, handle: Any = N
             actions, ms = timer(lambda ob=ob: policy.predict(ob.images, ob.instruction, ob.proprio))
             report = handle.last_step if handle is not None else None
             result.queries.append(query_stats(report, ms, vanilla_flops))
-            if recorder is not None and handle is not None:
-                recorder.add(handle, len(result.queries) - 1)
+            if recorder is not None:
+                _record_frame(recorder, policy, handle, estimator, ob)
             queue.extend(protocol.postprocess_gripper(np.asarray(actions).reshape(-1, 7)))
         obs, _, done, _ = env.step(queue.popleft().tolist())
         result.steps += 1
@@ -108,6 +127,28 @@ def run_episode(policy: Policy, task: LiberoTask, trial: int, *, handle: Any = N
             result.success = True
             break
     return result
+
+
+def _record_frame(recorder: Any, policy: Policy, handle: Any, estimator: Any, ob: Observation) -> None:
+    """Hand one query to the recorder (only due steps cost anything)."""
+    if handle is not None:
+        recorder.add(handle, ob.step, span=policy.chunk)
+        return
+    if not recorder.due(ob.step, policy.chunk):
+        return
+    from ..viz import frame_scores
+
+    frames = torch.from_numpy(np.stack(ob.images)).permute(0, 3, 1, 2).float() / 255.0
+    scores, note = None, ""
+    if estimator is not None:
+        pixel_values = policy.model_inputs(ob.images, ob.instruction, ob.proprio)["pixel_values"]
+        try:
+            scores = frame_scores(policy.model, estimator, policy.layout, pixel_values)
+        except JNDPatchError as exc:  # a picture is a by-product: draw the frames alone and say why
+            note = f" | no heatmap: {exc}"
+    title = f"step {ob.step} | vanilla (nothing compressed)" + (" | heatmap: JND score (rel)" if scores is not None
+                                                                  else note)
+    recorder.add_frames(frames, ob.step, grid=policy.layout.grid, scores=scores, title=title, span=policy.chunk)
 
 
 # ---- the driver ----------------------------------------------------------------------------
@@ -157,18 +198,37 @@ class RolloutConfig:
 
 
 def check_config(cfg: RolloutConfig) -> None:
-    """Refuse bad flags before anything slow is loaded."""
+    """Refuse bad flags before anything slow is loaded: suites, policies, ratios, rankers, patch
+    options, the estimator files, counts."""
     for suite in cfg.suites:
         protocol.suite_spec(suite)
     if not cfg.policies:
         raise JNDPatchError("--policy: name at least one of none, soft, strict_guarded, budgeted")
-    compress = any(p != VANILLA for p in cfg.policies)
+    compress = [s for s in cfg.settings() if s.policy != VANILLA]
+    unknown = sorted(set(cfg.options) - set(PatchSettings.__dataclass_fields__) - {"seed"})
+    if unknown:
+        raise JNDPatchError(f"--option: unknown option(s) {unknown}; see jnd_patch.PatchSettings")
+    for s in compress:
+        if s.ranker not in RANKERS:
+            raise JNDPatchError(f"--ranker: unknown ranker {s.ranker!r}; use one of {sorted(RANKERS)}")
+        try:
+            PatchSettings(policy=s.policy, ratio=s.ratio, ranker=s.ranker,
+                          **{k: v for k, v in cfg.options.items() if k != "seed"})
+        except (TypeError, ValueError) as exc:  # a wrongly typed --option value
+            raise JNDPatchError(f"setting {s.label} with --option {cfg.options}: {exc}") from exc
+        except JNDPatchError as exc:
+            raise JNDPatchError(f"--policy / --ratio / --option: {exc}") from exc
     if compress and "jnd" in cfg.rankers and not cfg.estimator:
         raise JNDPatchError(
             "ranker 'jnd' (the default) needs an Action-JND estimator: pass --estimator PATH (a .safetensors "
             "file written by jnd_patch.save_estimator, trained for this checkpoint), or choose another ranker, "
             "e.g. --ranker vla_cache or --ranker random"
         )
+    if cfg.estimator and (compress or cfg.save_frames is not None):
+        for suite in cfg.suites:
+            path = Path(expand(cfg.estimator, suite)).expanduser()
+            if not path.is_file():
+                raise JNDPatchError(f"--estimator {cfg.estimator}: {path} does not exist (suite {suite})")
     positive = [cfg.trials, cfg.save_every, cfg.max_steps or 1, cfg.threads or 1]
     if min(positive) < 1:
         raise JNDPatchError("--trials, --max-steps, --save-every and --threads must be positive")
@@ -199,9 +259,11 @@ def is_random_stand_in(name: str) -> bool:
 
 @dataclass
 class _Loaded:
-    name: str
+    name: str  # the checkpoint
+    suite: str  # whose dataset statistics (unnorm_key, OFT proprio) ``policy`` uses
     policy: Policy
     estimator: Any
+    est_path: str | None
     timer: QueryTimer
     random_weights: bool
 
@@ -234,34 +296,54 @@ class Rollout:
             from ..viz import EpisodeRecorder
 
             self.recorder = EpisodeRecorder(cfg.save_frames, every=cfg.save_every)
-        self._noted: set[str] = set()
+        self._fingerprints: dict[tuple[str, bool], tuple[dict, dict, dict]] = {}
         self.succeeded = self.finished = 0
 
     # ---- loading ------------------------------------------------------------------------
     def load(self, suite: str) -> _Loaded:
-        """The policy for ``suite`` (reloaded only when ``{suite}`` gives another checkpoint)."""
-        name = expand(self.cfg.model, suite)
-        if self.loaded is not None and self.loaded.name == name:
-            return self.loaded
-        if self.loaded is not None:
-            self.loaded = None
-            if self.device.type == "cuda":
-                torch.cuda.empty_cache()
-        policy = self.loader(name, device=self.device, dtype=self.dtype, suite=suite)
-        estimator = None
-        est_path = expand(self.cfg.estimator, suite)
-        if est_path and any(s.policy != VANILLA for s in self.cfg.settings()):
+        """The policy and estimator for ``suite``.
+
+        The checkpoint is reloaded only when ``{suite}`` names another one; then the previous
+        model is dropped first (and CUDA's cache emptied) so two never sit in memory. One
+        checkpoint for several suites keeps its weights and switches to the suite's dataset
+        statistics (``Policy.for_suite``: unnorm_key = suite, as the public evaluation sets it).
+        """
+        name, est_path = expand(self.cfg.model, suite), self._estimator_path(suite)
+        cur = self.loaded
+        if cur is not None and (cur.name, cur.suite, cur.est_path) == (name, suite, est_path):
+            return cur
+        if cur is not None and cur.name == name:
+            policy, fresh = cur.policy.for_suite(suite), False
+            estimator = cur.estimator if cur.est_path == est_path else None
+        else:
+            self.loaded = cur = None
+            self._release()
+            policy, estimator, fresh = self.loader(name, device=self.device, dtype=self.dtype, suite=suite), None, True
+        if est_path and estimator is None:
             estimator = load_estimator(est_path, device=self.device)
         self._preflight(name, policy, estimator, est_path)
-        loaded = _Loaded(name, policy, estimator, QueryTimer(_device_of(policy.model)), is_random_stand_in(name))
-        self._warm_up(loaded)
+        timer = cur.timer if cur is not None else QueryTimer(_device_of(policy.model))
+        loaded = _Loaded(name, suite, policy, estimator, est_path, timer, is_random_stand_in(name))
+        if fresh:
+            self._warm_up(loaded)
+            self._say(f"model {name}: {policy.family}, {policy.views} view(s), chunk {policy.chunk}, "
+                      f"{self.device} {_dtype_name(policy)}; latency by "
+                      f"{TIMING_NAMES[loaded.timer.method]}")
+            if loaded.random_weights:
+                self._say(TINY_WARNING.replace("**", ""))
         self.loaded = loaded
-        self._say(f"model {name}: {policy.family}, {policy.views} view(s), chunk {policy.chunk}, "
-                  f"{self.device} {_dtype_name(policy)}; latency by "
-                  f"{TIMING_NAMES[loaded.timer.method]}")
-        if loaded.random_weights:
-            self._say(TINY_WARNING.replace("**", ""))
         return loaded
+
+    def _estimator_path(self, suite: str) -> str | None:
+        """The suite's estimator, when a compressed setting or a vanilla heatmap needs it."""
+        wanted = any(s.policy != VANILLA for s in self.cfg.settings()) or self.cfg.save_frames is not None
+        return expand(self.cfg.estimator, suite) if wanted else None
+
+    def _release(self) -> None:
+        """Free the memory of a dropped model before the next one loads."""
+        gc.collect()
+        if self.device.type == "cuda":
+            torch.cuda.empty_cache()
 
     def _preflight(self, name: str, policy: Policy, estimator: Any, est_path: str | None) -> None:
         """Apply and remove every setting once, so a bad setting fails now, not after hours."""
@@ -305,15 +387,7 @@ class Rollout:
         stopped = False
         try:
             for task in dict.fromkeys(t for t, _, _ in todo):
-                loaded = self.load(task.suite)
-                for setting in dict.fromkeys(s for t, _, s in todo if t is task):
-                    trials = [tr for t, tr, s in todo if t is task and s == setting]
-                    with self._patched(loaded, setting) as handle:
-                        for trial in trials:
-                            self._episode(loaded, task, trial, setting, handle)
-                            bar.update(1)
-                            bar.set_postfix_str(f"success {self.succeeded}/{self.finished} "
-                                                f"({100 * self.succeeded / self.finished:.1f}%)")
+                self._run_task(task, [(tr, s) for t, tr, s in todo if t is task], bar)
                 task.close()
         except _StopRun:
             stopped = True
@@ -325,19 +399,59 @@ class Rollout:
         rows = self.report()
         if stopped:
             self._say("stopped by a second Ctrl-C; every finished episode is recorded. Rerun the command to resume "
-                      "(with --retry-errors to rerun the interrupted episode too)")
+                      "(the interrupted episode reruns too)")
             raise KeyboardInterrupt
         return rows
 
+    def _run_task(self, task: LiberoTask, items: list[tuple[int, Setting]], bar: tqdm) -> None:
+        """One task's episodes (no reference to the loaded model outlives the call, so the next
+        suite's checkpoint does not load beside it)."""
+        loaded = self.load(task.suite)
+        for setting in dict.fromkeys(s for _, s in items):
+            with self._patched(loaded, setting) as handle:
+                for trial in [tr for tr, s in items if s == setting]:
+                    self._episode(loaded, task, trial, setting, handle)
+                    bar.update(1)
+                    if self.finished:
+                        bar.set_postfix_str(f"success {self.succeeded}/{self.finished} "
+                                            f"({100 * self.succeeded / self.finished:.1f}%)")
+
     def _needed(self, done: dict[str, dict], task: LiberoTask, trial: int, s: Setting) -> bool:
+        """Not recorded yet, interrupted (always rerun), or failed with an error and --retry-errors."""
         rec = done.get(self._key(task, trial, s))
-        return rec is None or (self.cfg.retry_errors and rec["error"] is not None)
+        return (rec is None or bool(rec.get("interrupted"))
+                or (self.cfg.retry_errors and rec["error"] is not None))
 
     def _key(self, task: LiberoTask, trial: int, s: Setting) -> str:
         return episode_key(model=self.cfg.model, suite=task.suite, task_id=task.task_id, trial=trial, policy=s.policy,
-                           ratio=s.ratio, ranker=s.ranker, seed=self.cfg.seed, max_steps=self.cfg.max_steps)
+                           ratio=s.ratio, ranker=s.ranker, fingerprint=self._fingerprint(task.suite, s)[0])
+
+    def _fingerprint(self, suite: str, s: Setting) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
+        """``(full, row, base)`` fingerprints of an episode's settings.
+
+        ``base``: dtype, device type, step limit, seed (what vanilla depends on); ``row``: plus
+        the estimator template and patch options (a table row); ``full``: plus this suite's
+        estimator file and its sha256 (the record key). Device type, not index: the shards of
+        one run on ``cuda:0..7`` are one setting.
+        """
+        cache = self._fingerprints.get((suite, s.policy == VANILLA))
+        if cache is not None:
+            return cache
+        name = expand(self.cfg.model, suite)
+        dtype = resolve_dtype(self.dtype, self.device, real=not is_random_stand_in(name))
+        base = {"dtype": str(dtype).removeprefix("torch."), "device": self.device.type,
+                "max_steps": self.cfg.max_steps, "seed": self.cfg.seed}
+        row, full = dict(base), dict(base)
+        if s.policy != VANILLA:
+            options = {k: repr(v) for k, v in sorted(self.cfg.options.items())}
+            row |= {"estimator": self.cfg.estimator, "options": options}
+            est = expand(self.cfg.estimator, suite)
+            full = {**row, "estimator_file": est, "estimator_sha256": file_digest(est) if est else None}
+        self._fingerprints[(suite, s.policy == VANILLA)] = (full, row, base)
+        return full, row, base
 
     def _apply(self, policy: Policy, estimator: Any, s: Setting) -> Any:
+        """Patch for setting ``s``; each episode reseeds the handle (``episode_seed``)."""
         options = {"seed": self.cfg.seed, **self.cfg.options}
         return apply(policy.model, estimator, policy=s.policy, ratio=s.ratio, ranker=s.ranker,
                      layout=policy.layout, **options)
@@ -354,15 +468,12 @@ class Rollout:
             handle.remove()
 
     def _episode(self, loaded: _Loaded, task: LiberoTask, trial: int, s: Setting, handle: Any) -> None:
-        recorder = self.recorder if handle is not None else None
-        if self.recorder is not None and handle is None and "frames" not in self._noted:
-            self._noted.add("frames")
-            self._say("--save-frames: vanilla episodes have no compression to show; their frames are not saved")
         result, error, interrupted = EpisodeResult(), None, False
         t0 = time.perf_counter()
         try:
-            run_episode(loaded.policy, task, trial, handle=handle, max_steps=self.cfg.max_steps, recorder=recorder,
-                        timer=loaded.timer, result=result)
+            run_episode(loaded.policy, task, trial, handle=handle, max_steps=self.cfg.max_steps,
+                        recorder=self.recorder, timer=loaded.timer, result=result, estimator=loaded.estimator,
+                        seed=episode_seed(self.cfg.seed, task.suite, task.task_id, trial))
         except KeyboardInterrupt:
             error, interrupted = "KeyboardInterrupt: interrupted by the user (Ctrl-C)", True
             task.close()
@@ -371,20 +482,22 @@ class Rollout:
             task.close()
             self._say(f"{task.suite} task {task.task_id} trial {trial} {s.label}: crashed, recorded as failed: "
                       f"{type(exc).__name__}: {exc}")
-        frames = None
-        if recorder is not None and len(recorder):
-            outcome = "success" if result.success and error is None else "failure"
+        frames = sheet = None
+        if self.recorder is not None and len(self.recorder):
+            outcome = "interrupted" if interrupted else "success" if result.success and error is None else "failure"
             name = f"{task.suite}_task{task.task_id}_trial{trial}_{s.policy}_{s.ratio:g}_{s.ranker}_{outcome}"
             try:
-                frames = str(recorder.finish(name))
+                frames = str(self.recorder.finish(name))
+                sheet = str(self.recorder.last_sheet)
             except Exception as exc:  # pictures are a by-product: the episode's record must still be written
                 self._say(f"--save-frames: {name} not written: {type(exc).__name__}: {exc}")
-        self._record(loaded, task, trial, s, result, error, frames, time.perf_counter() - t0)
+        self._record(loaded, task, trial, s, result, error, interrupted, (frames, sheet), time.perf_counter() - t0)
         if interrupted:
             self._wait_for_second_interrupt(task, trial)
 
     def _wait_for_second_interrupt(self, task: LiberoTask, trial: int) -> None:
-        self._say(f"Ctrl-C: {task.suite} task {task.task_id} trial {trial} recorded as failed (interrupted). "
+        self._say(f"Ctrl-C: {task.suite} task {task.task_id} trial {trial} recorded as interrupted (not counted; "
+                  "a resumed run reruns it). "
                   "Press Ctrl-C again within 3 s to stop the run; otherwise it continues.")
         try:
             time.sleep(3.0)
@@ -392,11 +505,15 @@ class Rollout:
             raise _StopRun() from None
 
     def _record(self, loaded: _Loaded, task: LiberoTask, trial: int, s: Setting, result: EpisodeResult,
-                error: str | None, frames: str | None, wall_s: float) -> None:
+                error: str | None, interrupted: bool, pictures: tuple[str | None, str | None], wall_s: float) -> None:
         q = result.queries
         success = result.success and error is None
+        full, row, base = self._fingerprint(task.suite, s)
         rec = {
-            "key": self._key(task, trial, s), "model": self.cfg.model, "checkpoint": loaded.name,
+            "key": self._key(task, trial, s), "fingerprint": full, "setting": row, "row_id": fingerprint_id(row),
+            "base_id": fingerprint_id(base), "interrupted": interrupted,
+            "episode_seed": episode_seed(self.cfg.seed, task.suite, task.task_id, trial),
+            "model": self.cfg.model, "checkpoint": loaded.name, "unnorm_key": loaded.policy.unnorm_key,
             "family": loaded.policy.family, "random_weights": loaded.random_weights,
             "suite": task.suite, "task_id": task.task_id, "task": task.name, "instruction": task.instruction,
             "trial": trial, "policy": s.policy, "ratio": s.ratio, "ranker": s.ranker, "seed": self.cfg.seed,
@@ -407,12 +524,13 @@ class Rollout:
             "relative_flops": [x.relative_flops for x in q], "achieved": [x.achieved for x in q],
             "prefill_tokens": loaded.policy.prefill_tokens(task.instruction),
             "timing": result.timing, "device": str(self.device), "dtype": _dtype_name(loaded.policy),
-            "shard": list(self.cfg.shard), "frames": frames, "wall_s": wall_s,
+            "shard": list(self.cfg.shard), "frames": pictures[0], "sheet": pictures[1], "wall_s": wall_s,
             "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
         append_record(self.path, rec)
-        self.finished += 1
-        self.succeeded += int(success)
+        if not interrupted:
+            self.finished += 1
+            self.succeeded += int(success)
 
     def report(self) -> list[dict[str, Any]]:
         """Tables of everything recorded in ``out`` (written to results.json/.md when unsharded)."""
@@ -436,8 +554,14 @@ def run_rollouts(cfg: RolloutConfig, loader: Callable[..., Policy] = default_loa
 
 
 def merge_results(out_dir: str | Path) -> tuple[list[dict[str, Any]], str]:
-    """Merge every shard's JSONL in ``out_dir`` into results.json and results.md."""
+    """Merge every shard's JSONL in ``out_dir`` into results.json and results.md; prints a warning
+    for each missing shard file and each row with fewer episodes than the others."""
     out_dir = Path(out_dir)
     if not any(out_dir.glob("episodes*.jsonl")):
         raise JNDPatchError(f"--merge: no episodes*.jsonl in {out_dir}; run the rollouts with --out {out_dir} first")
-    return write_results(out_dir)
+    rows, text = write_results(out_dir)
+    for name in missing_shards(out_dir):
+        print(f"warning: --merge: {out_dir / name} is missing (that shard has not run or wrote nothing yet)")
+    for line in row_warnings(rows):
+        print(f"warning: --merge: {line}")
+    return rows, text

@@ -1,17 +1,22 @@
 """Merge episode records into the paper's tables (Tables I-III): JSON rows and Markdown.
 
-One table per model; one row per setting (policy, ratio, ranker), grouped like the paper:
-vanilla first, then one block per (policy, ratio). Columns: success per suite and their
-mean, the difference to the ``vla_cache`` row of the same block (the paper's baseline),
-decoder-prefill FLOPs and relative FLOPs (mean over queries), mean query latency and its
-difference to vanilla, control frequency (``chunk * 1000 / latency``) and the achieved
-reuse / prune ratio (mean over queries, first full step of each episode included).
+One table per model; one row per setting (policy, ratio, ranker and the record's ``row_id``:
+estimator template, patch options, dtype, device type, step limit, seed), grouped like the
+paper: vanilla first, then one block per (policy, ratio). Rows that differ only in those
+settings are tagged with their id and listed under the table, so a row never mixes them.
+Columns: success per suite and their mean, the difference to the ``vla_cache`` row of the
+same block (the paper's baseline), decoder-prefill FLOPs and relative FLOPs (mean over
+queries), mean query latency and its difference to vanilla, control frequency
+(``chunk * 1000 / latency``) and the achieved reuse / prune ratio (mean over queries, first
+full step of each episode included). Interrupted (Ctrl-C) episodes are left out of every
+number and counted in their own column; a resumed run reruns them.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import warnings
 from collections import defaultdict
 from pathlib import Path
 from typing import Any
@@ -40,51 +45,105 @@ def _suites(records: list[dict[str, Any]]) -> list[str]:
 
 
 def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
-    """One row per (model, policy, ratio, ranker), with the tables' numbers."""
+    """One row per (model, policy, ratio, ranker, row_id), with the tables' numbers."""
     groups: dict[tuple, list[dict[str, Any]]] = defaultdict(list)
     for r in records:
-        groups[(r["model"], r["policy"], float(r["ratio"]), r["ranker"])].append(r)
+        groups[(r["model"], r["policy"], float(r["ratio"]), r["ranker"], r.get("row_id"))].append(r)
     rows = []
-    for (model, policy, ratio, ranker), recs in groups.items():
+    for (model, policy, ratio, ranker, row_id), group in groups.items():
+        recs = [r for r in group if not r.get("interrupted")]
         success = {}
         for suite in _suites(recs):
             s = [bool(r["success"]) for r in recs if r["suite"] == suite]
             success[suite] = 100.0 * sum(s) / len(s)
         latency = [v for r in recs for v in r["latency_ms"]]
-        chunk = recs[0]["chunk"]
+        chunk = group[0]["chunk"]
         mean_latency = _mean(latency)
         rows.append({
-            "model": model, "family": recs[0]["family"], "random_weights": any(r["random_weights"] for r in recs),
-            "policy": policy, "ratio": ratio, "ranker": ranker,
+            "model": model, "family": group[0]["family"],
+            "random_weights": any(r["random_weights"] for r in group),
+            "policy": policy, "ratio": ratio, "ranker": ranker, "row_id": row_id,
+            "base_id": group[0].get("base_id"), "setting": group[0].get("setting"),
             "success": success, "episodes": {s: sum(r["suite"] == s for r in recs) for s in success},
             "accuracy": _mean(list(success.values())),
             "errors": sum(r["error"] is not None for r in recs),
+            "interrupted": len(group) - len(recs),
             "queries": len(latency),
             "tflops": _mean([v for r in recs for v in r["flops"]]) / 1e12,
             "relative_flops": _mean([v for r in recs for v in r["relative_flops"]]),
             "latency_ms": mean_latency,
             "frequency_hz": chunk * 1000.0 / mean_latency if mean_latency > 0 else float("nan"),
             "achieved_ratio": _mean([v for r in recs for v in r["achieved"]]),
-            "timing": sorted({r["timing"] for r in recs}),
-            "devices": sorted({r["device"] for r in recs}),
-            "max_steps": sorted({r["max_steps"] or 0 for r in recs}),
+            "timing": sorted({r["timing"] for r in group}),
+            "devices": sorted({r["device"] for r in group}),
+            "max_steps": sorted({r["max_steps"] or 0 for r in group}),
             "chunk": chunk,
         })
+        _warn_mixed_estimators(rows[-1], recs)
     _add_deltas(rows)
     order = {p: i for i, p in enumerate(_BLOCK_NAMES)}
     rows.sort(key=lambda r: (r["model"], order.get(r["policy"], 9), r["ratio"], r["ranker"] != BASELINE_RANKER,
-                             r["ranker"]))
+                             r["ranker"], r["row_id"] or ""))
     return rows
 
 
+def _warn_mixed_estimators(row: dict[str, Any], recs: list[dict[str, Any]]) -> None:
+    """An estimator file retrained in place between episodes of one row: say so (use a new --out)."""
+    by_suite: dict[str, set[str]] = defaultdict(set)
+    for r in recs:
+        sha = (r.get("fingerprint") or {}).get("estimator_sha256")
+        if sha:
+            by_suite[r["suite"]].add(sha)
+    mixed = sorted(s for s, shas in by_suite.items() if len(shas) > 1)
+    if mixed:
+        warnings.warn(f"row {row['policy']} {row['ratio']:g} {row['ranker']} of {row['model']}: episodes of {mixed} "
+                      "ran with different estimator files (same path, new content); rerun into a new --out",
+                      stacklevel=3)
+
+
+def row_warnings(rows: list[dict[str, Any]]) -> list[str]:
+    """Rows with fewer episodes than the fullest row of their model (a shard or run not finished?)."""
+    out = []
+    for model in sorted({r["model"] for r in rows}):
+        mrows = [r for r in rows if r["model"] == model]
+        most = max(sum(r["episodes"].values()) for r in mrows)
+        for r in mrows:
+            n = sum(r["episodes"].values())
+            if n < most:
+                out.append(f"{model} {_method(r, tagged=True)} ({r['policy']}, ratio {r['ratio']:g}) has {n} "
+                           f"episode(s), other rows up to {most}")
+    return out
+
+
 def _add_deltas(rows: list[dict[str, Any]]) -> None:
-    by_key = {(r["model"], r["policy"], r["ratio"], r["ranker"]): r for r in rows}
+    """Vanilla and the vla_cache baseline are matched on the same dtype / device / limit / seed
+    (``base_id``) and, for the baseline, the same patch options."""
+    vanilla = {(r["model"], r["base_id"]): r for r in rows if r["policy"] == "none"}
+    base = {(r["model"], r["policy"], r["ratio"], r["base_id"], _options(r)): r for r in rows
+            if r["ranker"] == BASELINE_RANKER}
     for r in rows:
-        vanilla = by_key.get((r["model"], "none", 0.0, "-"))
-        base = by_key.get((r["model"], r["policy"], r["ratio"], BASELINE_RANKER))
-        r["delta_latency_ms"] = r["latency_ms"] - vanilla["latency_ms"] if vanilla and r is not vanilla else None
-        same_suites = base is not None and base["success"].keys() == r["success"].keys()
-        r["delta_accuracy"] = r["accuracy"] - base["accuracy"] if same_suites and r["policy"] != "none" else None
+        v = vanilla.get((r["model"], r["base_id"]))
+        b = base.get((r["model"], r["policy"], r["ratio"], r["base_id"], _options(r)))
+        r["delta_latency_ms"] = r["latency_ms"] - v["latency_ms"] if v and r is not v else None
+        same_suites = b is not None and b["success"].keys() == r["success"].keys()
+        r["delta_accuracy"] = r["accuracy"] - b["accuracy"] if same_suites and r["policy"] != "none" else None
+
+
+def _options(row: dict[str, Any]) -> str:
+    return json.dumps((row.get("setting") or {}).get("options"), sort_keys=True)
+
+
+def _tagged_models(rows: list[dict[str, Any]]) -> set[str]:
+    """Models whose rows need a setting tag: one (policy, ratio, ranker) under several settings."""
+    seen: dict[tuple, set] = defaultdict(set)
+    for r in rows:
+        seen[(r["model"], r["policy"], r["ratio"], r["ranker"])].add(r["row_id"])
+    return {k[0] for k, ids in seen.items() if len(ids) > 1}
+
+
+def _method(r: dict[str, Any], tagged: bool) -> str:
+    name = "Vanilla" if r["policy"] == "none" else r["ranker"]
+    return f"{name} [{r['row_id']}]" if tagged and r["row_id"] else name
 
 
 def _fmt(v: float | None, spec: str, signed: bool = False) -> str:
@@ -96,8 +155,10 @@ def _fmt(v: float | None, spec: str, signed: bool = False) -> str:
 def markdown(rows: list[dict[str, Any]]) -> str:
     """The tables in the paper's layout, one per model, with what to read them by."""
     out = []
+    tagged_models = _tagged_models(rows)
     for model in sorted({r["model"] for r in rows}):
         mrows = [r for r in rows if r["model"] == model]
+        tagged = model in tagged_models
         suites = [s for s in protocol.SUITES if any(s in r["success"] for r in mrows)]
         timing = sorted({t for r in mrows for t in r["timing"]})
         out.append(f"### {model} ({mrows[0]['family']}) on LIBERO")
@@ -114,7 +175,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
         out += ["; ".join(notes) + ".", ""]
         head = ["Method", *[protocol.SUITES[s].label for s in suites], "Acc.(%)", "ΔAcc.", "FLOPs(T)",
                 "Rel. FLOPs(%)", "Latency(ms)", "ΔLatency(ms)", "Freq.(Hz)", "Achieved ratio(%)", "Episodes",
-                "Errors"]
+                "Errors", "Interrupted"]
         out.append("| " + " | ".join(head) + " |")
         out.append("|" + "---|" * len(head))
         block = None
@@ -125,14 +186,22 @@ def markdown(rows: list[dict[str, Any]]) -> str:
                 name = _BLOCK_NAMES.get(r["policy"], r["policy"])
                 title = name if r["policy"] == "none" else f"{name} ({r['policy']}), ratio = {100 * r['ratio']:g}%"
                 out.append(f"| *{title}* |" + " |" * (len(head) - 1))
-            method = "Vanilla" if r["policy"] == "none" else r["ranker"]
-            cells = [method, *[_fmt(r["success"].get(s), ".2f") for s in suites], _fmt(r["accuracy"], ".2f"),
+            cells = [_method(r, tagged), *[_fmt(r["success"].get(s), ".2f") for s in suites],
+                     _fmt(r["accuracy"], ".2f"),
                      _fmt(r["delta_accuracy"], ".2f", True), _fmt(r["tflops"], ".4g"),
                      _fmt(100 * r["relative_flops"], ".2f"), _fmt(r["latency_ms"], ".2f"),
                      _fmt(r["delta_latency_ms"], ".2f", True), _fmt(r["frequency_hz"], ".2f"),
-                     _fmt(100 * r["achieved_ratio"], ".1f"), str(sum(r["episodes"].values())), str(r["errors"])]
+                     _fmt(100 * r["achieved_ratio"], ".1f"), str(sum(r["episodes"].values())), str(r["errors"]),
+                     str(r["interrupted"])]
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
+        if tagged:
+            out.append("Settings of the tagged rows:")
+            for r in mrows:
+                if r["row_id"]:
+                    setting = ", ".join(f"{k}={v}" for k, v in sorted((r["setting"] or {}).items()))
+                    out.append(f"- [{r['row_id']}] {_method(r, False)} ({r['policy']}, {r['ratio']:g}): {setting}")
+            out.append("")
     return "\n".join(out)
 
 
