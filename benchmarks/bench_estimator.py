@@ -133,7 +133,7 @@ def evaluate(target, held_out, estimators, settings, rankers) -> list[dict]:
                                 metrics.setdefault(k, []).append(v)
                             rep = handle.last_step
                             flops.append(rep.relative_flops)
-                            compressed.append((rep.pruned or max(rep.reused.values(), default=0)) / rep.num_visual)
+                            compressed.append((rep.pruned or max(rep.reused.values(), default=0)) / rep.compressible)
             rows.append({"policy": policy, "ratio": ratio, "ranker": ranker, "pairs": len(flops),
                          "compressed": statistics.mean(compressed), "rel_flops": statistics.mean(flops),
                          **{k: statistics.mean(v) for k, v in metrics.items()},
@@ -203,6 +203,8 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch threads (1: no spin-waiting on a shared CPU)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--save", help="also write the trained estimator here")
+    p.add_argument("--ranker", nargs="+", default=list(RANKERS),
+                   help="rows to compare: jnd, jnd-untrained and any jnd_patch ranker (fastv, divprune, ...)")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
@@ -253,7 +255,7 @@ def main() -> None:
           f"D_act {avg(first, 'd_act'):.4f} -> {avg(last, 'd_act'):.4f}, M {avg(first, 'M'):.3f} -> "
           f"{avg(last, 'M'):.3f}, rel score {avg(first, 'score_rel'):.3f} -> {avg(last, 'score_rel'):.3f}")
     t0 = time.perf_counter()
-    rows = evaluate(target, held_out, {"trained": trained.eval(), "untrained": untrained.eval()}, SETTINGS, RANKERS)
+    rows = evaluate(target, held_out, {"trained": trained.eval(), "untrained": untrained.eval()}, SETTINGS, args.ranker)
     checks = {name: perturbation_check(target, held_out, est, config.objective, seed=args.seed)
               for name, est in (("trained", trained), ("untrained", untrained))}
     print(f"evaluation: {time.perf_counter() - t0:.0f} s\n")

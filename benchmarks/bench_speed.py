@@ -6,7 +6,7 @@ side by side in one run (settings interleaved step by step): prefill time, per-a
 time (prefill + 6 decode steps), the plugin's own per-step overhead (estimator +
 selection) and the analytic relative FLOPs, one row per policy x ratio x ranker.
 
-    python benchmarks/bench_speed.py [--hidden 512] [--repeats 5] [--rankers jnd random]
+    python benchmarks/bench_speed.py [--hidden 512] [--repeats 5] [--ranker jnd random]
         [--settings strict_guarded:0.6 budgeted:0.75 ...]
 """
 
@@ -111,7 +111,7 @@ def main() -> None:
     ap.add_argument("--layers", type=int, default=32)
     ap.add_argument("--repeats", type=int, default=5, help="control steps measured per setting")
     ap.add_argument("--settings", nargs="+", default=DEFAULT_SETTINGS, help="policy:ratio pairs")
-    ap.add_argument("--rankers", nargs="+", default=["jnd"], help="one row per ranker for every setting")
+    ap.add_argument("--ranker", nargs="+", default=["jnd"], help="one row per ranker for every setting")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -123,7 +123,7 @@ def main() -> None:
     frames = moving_object_frames(args.repeats + 1)
     with torch.no_grad():  # warm-up
         vla.predict_action_tokens(ids, frames[0])
-    results = measure_all(vla, est, ids, frames, parse_settings(args.settings, args.rankers))
+    results = measure_all(vla, est, ids, frames, parse_settings(args.settings, args.ranker))
     base = results["vanilla"]
     print(f"OpenVLA-shaped random model: {args.layers} layers, hidden {args.hidden}, 282-token prefill, "
           f"{torch.get_num_threads()} CPU threads, median of {args.repeats} steps (wall clock)\n")
