@@ -105,6 +105,10 @@ class Policy:
             return self
         return self.rebind(unnorm_key or suite)
 
+    @property
+    def dtype_name(self) -> str:
+        return str(self.dtype).removeprefix("torch.")
+
     def predict(self, images: list[np.ndarray], instruction: str, proprio: np.ndarray | None = None) -> np.ndarray:
         """``images``: uint8 (224, 224, 3) frames after the LIBERO preprocessing, primary first.
 

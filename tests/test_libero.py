@@ -190,6 +190,17 @@ def test_episode_loop_with_patch_and_success():
     assert all(q.flops == pytest.approx(q.relative_flops * vanilla) for q in result.queries)
 
 
+def test_each_episode_reseeds_the_random_ranker():
+    """Episodes draw their own random order: another episode seed, another selection."""
+    policy = load_policy("tiny")
+    picks = []
+    with jnd_patch.apply(policy.model, None, policy="strict_guarded", ratio=0.6, ranker="random") as handle:
+        for seed in (1, 2, 1):
+            run_episode(policy, FakeTask(), 0, handle=handle, max_steps=2, seed=seed)
+            picks.append(handle.last_step.selected)
+    assert torch.equal(picks[0], picks[2]) and not torch.equal(picks[0], picks[1])
+
+
 # ---- records, sharding, tables ---------------------------------------------------------------
 def test_shards_partition_the_pairs():
     assert records.parse_shard("1/4") == (1, 4)

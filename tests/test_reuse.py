@@ -316,3 +316,14 @@ def test_hf_generate_drives_the_patch(vla, ids, frames, estimator):
         assert handle.last_step.reused[max(handle.last_step.reused)] == round(0.6 * 256)
     assert out.shape[-1] >= 7
     assert torch.equal(out, ref)
+
+
+def test_reset_seed_restarts_the_random_order(vla, ids, frames, estimator):
+    with jnd_patch.apply(vla, estimator, ratio=0.6, ranker="random") as handle:
+        picks = []
+        for seed in (None, 5, None):
+            handle.reset(seed)
+            run(vla, ids, frames[0])
+            run(vla, ids, frames[1])
+            picks.append(handle.last_step.selected)
+    assert torch.equal(picks[0], picks[2]) and not torch.equal(picks[0], picks[1])

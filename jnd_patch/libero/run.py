@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch import nn
 from tqdm import tqdm
 
 from ..adapters import TINY, Policy, load_policy, resolve_dtype
@@ -69,10 +68,6 @@ class EpisodeResult:
     timing: str = "wall_clock"
 
 
-def _device_of(model: nn.Module) -> torch.device:
-    return next(model.parameters()).device
-
-
 def episode_seed(seed: int, suite: str, task_id: int, trial: int) -> int:
     """The seed of one episode, from ``(seed, suite, task, trial)`` alone: a sharded or resumed
     run draws the same random numbers for an episode as one unsharded run."""
@@ -97,12 +92,12 @@ def run_episode(policy: Policy, task: LiberoTask, trial: int, *, handle: Any = N
     ``result`` to keep what was measured if the episode raises.
     """
     result = EpisodeResult() if result is None else result
-    timer = QueryTimer(_device_of(policy.model)) if timer is None else timer
+    timer = QueryTimer(policy.device) if timer is None else timer
     result.timing = timer.method
     limit = task.max_steps if max_steps is None else max_steps
     vanilla_flops = policy.vanilla_prefill_flops(task.instruction)
     if handle is not None:
-        handle.reset()
+        handle.reset(seed)  # the random ranker's draws depend on this episode alone
     obs = task.reset(trial)
     env = task.env()
     for _ in range(protocol.WAIT_STEPS):
@@ -268,10 +263,6 @@ class _Loaded:
     random_weights: bool
 
 
-def _dtype_name(policy: Policy) -> str:
-    return str(next(policy.model.parameters()).dtype).removeprefix("torch.")
-
-
 class _StopRun(Exception):
     """A second Ctrl-C: stop after what is recorded."""
 
@@ -322,12 +313,12 @@ class Rollout:
         if est_path and estimator is None:
             estimator = load_estimator(est_path, device=self.device)
         self._preflight(name, policy, estimator, est_path)
-        timer = cur.timer if cur is not None else QueryTimer(_device_of(policy.model))
+        timer = cur.timer if cur is not None else QueryTimer(policy.device)
         loaded = _Loaded(name, suite, policy, estimator, est_path, timer, is_random_stand_in(name))
         if fresh:
             self._warm_up(loaded)
             self._say(f"model {name}: {policy.family}, {policy.views} view(s), chunk {policy.chunk}, "
-                      f"{self.device} {_dtype_name(policy)}; latency by "
+                      f"{self.device} {policy.dtype_name}; latency by "
                       f"{TIMING_NAMES[loaded.timer.method]}")
             if loaded.random_weights:
                 self._say(TINY_WARNING.replace("**", ""))
@@ -523,7 +514,7 @@ class Rollout:
             "latency_ms": [x.latency_ms for x in q], "flops": [x.flops for x in q],
             "relative_flops": [x.relative_flops for x in q], "achieved": [x.achieved for x in q],
             "prefill_tokens": loaded.policy.prefill_tokens(task.instruction),
-            "timing": result.timing, "device": str(self.device), "dtype": _dtype_name(loaded.policy),
+            "timing": result.timing, "device": str(self.device), "dtype": loaded.policy.dtype_name,
             "shard": list(self.cfg.shard), "frames": pictures[0], "sheet": pictures[1], "wall_s": wall_s,
             "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
