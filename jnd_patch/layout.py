@@ -88,6 +88,12 @@ class VisualLayout:
             )
         return torch.arange(lo, hi, device=device)
 
+    def view_indices(self, views: tuple[int, ...], device: torch.device | None = None) -> torch.Tensor:
+        """Visual indices (0 .. N-1) of the tokens of ``views``."""
+        n = self.tokens_per_view
+        idx = [torch.arange(v * n, (v + 1) * n, device=device) for v in views]
+        return torch.cat(idx) if idx else torch.empty(0, dtype=torch.long, device=device)
+
     def action_positions(self, seq_len: int, device: torch.device | None = None) -> torch.Tensor:
         """Sequence positions of the action-slot queries (empty for autoregressive decoding)."""
         lo = seq_len - self.text_end_offset

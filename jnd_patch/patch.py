@@ -95,7 +95,10 @@ class _Resolved:
     intermediate: int
     k_stable: int
     k_protect: int
-    views: tuple[int, ...]
+    views: tuple[int, ...]  # compressed views
+    compress_idx: torch.Tensor  # their visual indices
+    blocked_idx: torch.Tensor  # visual indices never compressed (the other views)
+    budget: int  # visual tokens compressed per step (deepest layer)
 
 
 class PatchHandle:
@@ -227,8 +230,13 @@ class PatchHandle:
         k_stable = s.k_stable if s.k_stable is not None else K_STABLE.get(backbone, DEFAULT_K_STABLE)
         k_protect = s.k_protect if s.k_protect is not None else K_PROTECT.get(backbone, DEFAULT_K_PROTECT)
         cfg = self.decoder.config
+        device = next(self.decoder.parameters()).device
+        lay = self.layout
+        blocked = tuple(v for v in range(lay.views) if v not in views)
         return _Resolved(layers, attn_layer, prune_layer, rank_layer, own_from, n, cfg.hidden_size,
-                         cfg.intermediate_size, round(k_stable * scale), round(k_protect * scale), views)
+                         cfg.intermediate_size, round(k_stable * scale), round(k_protect * scale), views,
+                         lay.view_indices(views, device), lay.view_indices(blocked, device),
+                         round(s.ratio * len(views) * lay.tokens_per_view))
 
     def _install(self) -> None:
         get_plan = lambda: self.plan  # noqa: E731
@@ -298,7 +306,7 @@ class PatchHandle:
         if plan is not None and plan.new_kv:  # KV reuse: commit what the next step reuses
             st.kv = plan.new_kv
             st.prev_attention = plan.attention
-            st.prev_entropy = torch.stack([plan.entropy[i] for i in sorted(plan.entropy)])
+            st.prev_entropy = torch.stack([plan.entropy[i] for i in sorted(plan.entropy)]) if plan.entropy else None
             st.final_visual = plan.final_visual
         if plan is not None and plan.pruning:  # its decode steps record action attention
             st.decode = DecodeContext(self._cfg.prune_layer, plan.seq_len, plan.kept[plan.last_layer])
@@ -339,7 +347,7 @@ class PatchHandle:
         s, c, lay, st = self.settings, self._cfg, self.layout, self.state
         seq_len, n_vis = embeds.shape[1], lay.num_visual
         report = StepReport(step=st.step, policy=s.policy, ranker=s.ranker, num_visual=n_vis,
-                            compressible=len(c.views) * lay.tokens_per_view,
+                            compressible=int(c.compress_idx.numel()),
                             reused={} if s.pruning else {i: 0 for i in c.layers})
         self.last_step = report
         if s.ratio == 0:
@@ -362,15 +370,15 @@ class PatchHandle:
             num_layers=c.num_layers, own_from=0 if s.pruning else c.own_from, device=device, seq_len=seq_len,
             vis_start=lay.start, num_visual=n_vis, causal=not lay.bidirectional,
             attn_layer=-1 if s.pruning else c.attn_layer, rank_layer=c.rank_layer, pruning=s.pruning,
+            record_entropy=not s.pruning and s.schedule == "vla_cache",
             prune_layer=c.prune_layer, action_pos=action_pos, text_pos=lay.text_positions(seq_len, device),
             cos=cos, sin=sin, prev_kv=st.kv, prev_final=st.final_visual,
         )
-        self._account(plan, report)
         history = st.has_history(s.pruning)
         if not history:
             report.note = "full computation (no previous step)"
         if not (history or (s.pruning and s.prune_first_step)):
-            return plan
+            return plan  # relative_flops stays 1.0
         features = embeds[0, lay.start : lay.end]
 
         def compress(plan: StepPlan) -> None:
@@ -399,12 +407,13 @@ class PatchHandle:
         attention = attention.float().to(frames.device)
         sims, stable, protected = [], [], []
         for v in range(lay.views):
+            if v not in c.views:  # never compressed: no similarity needed
+                sims.append(frames.new_zeros(per_view))
+                continue
             sim = sel.patch_similarity(frames[v], prev_frames[v], lay.patch)
             sims.append(sim)
-            if v in c.views:
-                stable.append(sel.stable_set(sim, s.tau, c.k_stable) + v * per_view)
-                protected.append(sel.top_indices(attention[v * per_view : (v + 1) * per_view], c.k_protect)
-                                 + v * per_view)
+            stable.append(sel.stable_set(sim, s.tau, c.k_stable) + v * per_view)
+            protected.append(sel.top_indices(attention[v * per_view : (v + 1) * per_view], c.k_protect) + v * per_view)
         protected_all = torch.cat(protected)
         return torch.cat(sims), sel.set_difference(torch.cat(stable), protected_all), protected_all
 
@@ -414,9 +423,8 @@ class PatchHandle:
 
         ``rows``: this forward's layer K-1 attention rows (attention rankers only).
         """
-        c, lay, n_vis = self._cfg, self.layout, self.layout.num_visual
-        per_view = lay.tokens_per_view
-        idx = torch.cat([torch.arange(v * per_view, (v + 1) * per_view) for v in c.views]).to(features.device)
+        c, n_vis = self._cfg, self.layout.num_visual
+        idx = c.compress_idx
         sub = lambda t: None if t is None else t.to(features.device)[..., idx]  # noqa: E731
         ranker, notes = self.settings.ranker, []
         if similarity is None:  # first step (prune_first_step): no previous frame
@@ -425,7 +433,7 @@ class PatchHandle:
                 ranker = "random"
                 notes.append("vla_cache: no previous frame on the first step; seeded random order")
         inputs = RankInputs(features=features[idx], similarity=similarity[idx].float(), estimator=self.estimator,
-                            score_kind=kind, generator=self._rng, budget=round(self.settings.ratio * idx.numel()),
+                            score_kind=kind, generator=self._rng, budget=c.budget,
                             last_row=sub(rows.get("last_row")), text_rows=sub(rows.get("text_rows")), notes=notes)
         scores = torch.full((n_vis,), float("-inf"), device=features.device)
         scores[idx] = rank(ranker, inputs).to(features.device).float()
@@ -433,48 +441,32 @@ class PatchHandle:
             report.note = "; ".join(filter(None, [report.note, *inputs.notes]))
         return scores
 
-    def _blocked(self, device: torch.device) -> torch.Tensor:
-        """Visual indices of the views that are never compressed."""
-        per_view = self.layout.tokens_per_view
-        out = [torch.arange(v * per_view, (v + 1) * per_view) for v in range(self.layout.views)
-               if v not in self._cfg.views]
-        return torch.cat(out).to(device) if out else torch.empty(0, dtype=torch.long, device=device)
-
-    def _budget(self) -> int:
-        return round(self.settings.ratio * len(self._cfg.views) * self.layout.tokens_per_view)
-
     def _select_pruned(self, features: torch.Tensor, frames: torch.Tensor, report: StepReport,
                        history: bool, rows: dict[str, torch.Tensor]) -> torch.Tensor:
         """Algorithm 2 / eq. 12: TopK of the safe candidates by abs score, then filled by score."""
-        device = features.device
-        budget, blocked = self._budget(), self._blocked(device)
+        budget, blocked = self._cfg.budget, self._cfg.blocked_idx
         if history:
             similarity, candidates, protected = self._candidates(frames, self.state.prev_action_attention)
         else:  # opt-in first step: no temporal cue, every compressible position is a candidate
-            similarity, protected = None, blocked[:0]
-            candidates = sel.set_difference(torch.arange(self.layout.num_visual, device=device), blocked)
+            similarity, protected, candidates = None, blocked[:0], self._cfg.compress_idx
             report.note = "first step: pruned by score alone (prune_first_step=True)"
         scores = self._scores(features, similarity, "abs", report, rows)
         pruned, n_safe = sel.prune_order(scores, candidates, budget, blocked)
         report.pruned = int(pruned.numel())
         report.candidates = int(candidates.numel())
         report.fallback = report.pruned - n_safe
-        report.selected, report.protected = pruned.cpu(), protected.cpu()
-        report.guard = blocked.cpu()
-        report.scores = scores.cpu()
+        report.selected, report.protected, report.guard, report.scores = pruned, protected, blocked, scores
         return pruned
 
     def _select_reused(self, features: torch.Tensor, frames: torch.Tensor, report: StepReport,
                        rows: dict[str, torch.Tensor]) -> dict[int, torch.Tensor]:
         """Algorithm 1: candidates, scores, budgets -> reuse set per controlled layer."""
-        s, c, st, n_vis = self.settings, self._cfg, self.state, self.layout.num_visual
-        device = features.device
-        prev_attn = st.prev_attention.float().to(device)
+        s, c, st = self.settings, self._cfg, self.state
+        prev_attn = st.prev_attention.float().to(features.device)
         similarity, candidates, protected = self._candidates(frames, prev_attn)
-        budget, blocked = self._budget(), self._blocked(device)
+        budget, blocked, n_comp = c.budget, c.blocked_idx, c.compress_idx.numel()
         guard = blocked
         if s.policy == "strict_guarded":
-            n_comp = n_vis - blocked.numel()
             allowed = prev_attn.clone()
             allowed[blocked] = float("-inf")
             guard = torch.cat([blocked, sel.top_indices(allowed, sel.guard_size(n_comp, budget, s.guard_fraction))])
@@ -483,15 +475,12 @@ class PatchHandle:
         weights = [1.0] * len(c.layers)
         if s.schedule == "vla_cache" and st.prev_entropy is not None:
             weights = sel.entropy_schedule(st.prev_entropy, [i - c.own_from for i in c.layers], s.growth)
-        counts = sel.layer_budgets(s.ratio, n_vis - blocked.numel(), weights)
+        counts = sel.layer_budgets(s.ratio, n_comp, weights)
         reuse = {i: order[: min(k, order.numel())] for i, k in zip(c.layers, counts, strict=True)}
         report.reused = {i: int(r.numel()) for i, r in reuse.items()}
         report.candidates = int(candidates.numel())
         report.fallback = max(0, report.reused[c.layers[-1]] - n_safe)
-        report.selected = reuse[c.layers[-1]].cpu()
-        report.guard = guard.cpu()
-        report.protected = protected.cpu()
-        report.scores = scores.cpu()
+        report.selected, report.guard, report.protected, report.scores = reuse[c.layers[-1]], guard, protected, scores
         return reuse
 
 

@@ -113,6 +113,7 @@ class StepPlan:
     sin: torch.Tensor
     prefill: bool = True
     pruning: bool = False
+    record_entropy: bool = False  # per-layer text-row entropy for VLA-Cache's schedule (KV reuse)
     rank_layer: int = -1  # layer whose last/text rows the attention rankers read; -1: none
     compress_at: int = -1  # layer at which ``on_compress`` fills the compression; -1: already filled
     on_compress: Callable[[StepPlan], None] | None = None
@@ -156,7 +157,8 @@ class StepPlan:
     def fill_reuse(self, reuse_by_layer: dict[int, torch.Tensor]) -> None:
         """KV reuse: kept/reused/drop per layer from the controlled layers' reuse sets.
 
-        ``reuse_by_layer`` maps controlled layer -> visual indices; sets must grow with depth.
+        ``reuse_by_layer`` maps controlled layer -> visual indices; each set contains the
+        previous one (they are prefixes of one order, ``selection.reuse_order``).
         """
         positions = self.positions
         current = positions[:0]
@@ -165,10 +167,7 @@ class StepPlan:
         self.drop = {}
         for i in range(self.own_from, self.last_layer + 1):
             if i in reuse_by_layer and reuse_by_layer[i].numel() > current.numel():
-                new = reuse_by_layer[i].to(positions.device)
-                if not torch.isin(current, new).all():
-                    raise ValueError("reuse sets must grow with depth")
-                current = torch.sort(new).values
+                current = torch.sort(reuse_by_layer[i].to(positions.device)).values  # prefixes of one order
                 gone = torch.zeros(self.seq_len, dtype=torch.bool, device=positions.device)
                 gone[current + self.vis_start] = True
                 self.drop[i] = torch.nonzero(~gone[kept]).flatten()

@@ -143,12 +143,14 @@ def _record(plan: StepPlan, idx: int, q: torch.Tensor, keys: torch.Tensor) -> No
     """
     vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
     kept = plan.kept[idx]
-    if idx in plan.text_rows and (plan.reusing or idx == plan.rank_layer):
+    protect = plan.reusing and idx == plan.attn_layer
+    entropy = plan.reusing and plan.record_entropy
+    if idx in plan.text_rows and (protect or entropy or idx == plan.rank_layer):
         probs = attention_probs(q[:, plan.text_rows[idx]], keys, plan.text_pos, plan.causal)
-        if plan.reusing:
+        if entropy:
             plan.entropy[idx] = mean_entropy(probs)
-            if idx == plan.attn_layer:
-                plan.attention = probs.mean(dim=(0, 1))[vis]
+        if protect:
+            plan.attention = probs.mean(dim=(0, 1))[vis]
         if idx == plan.rank_layer:
             plan.rank_rows["text_rows"] = probs.mean(dim=0)[:, vis]
             last = attention_probs(q[:, -1:], keys, kept[-1:], plan.causal)
