@@ -40,7 +40,7 @@ from jnd_patch.estimators.collect import collect
 from jnd_patch.estimators.data import ObservationSample, ShardDataset, ShardWriter, episodes
 from jnd_patch.estimators.objective import ActionResponse, Objective, discrete_action_kl
 from jnd_patch.estimators.train import TrainConfig, load_target, train
-from jnd_patch.tiny import moving_object_frames
+from jnd_patch.tiny import frames_to_images, moving_object_frames
 
 SETTINGS = (("strict_guarded", 0.6), ("strict_guarded", 0.8), ("budgeted", 0.75), ("budgeted", 0.875))
 RANKERS = ("jnd", "jnd-untrained", "random", "vla_cache")
@@ -60,8 +60,7 @@ def synthetic_episodes(n: int, steps: int, views: int, seed: int) -> list[list[O
         start, drift = rng.uniform(-1, 1, 8), rng.uniform(-0.05, 0.05, 8)
         eps = []
         for t in range(steps):
-            frames = np.concatenate([(lay.frames(pv[t]).permute(0, 2, 3, 1) * 255).round().to(torch.uint8).numpy()
-                                     for pv in per_view])
+            frames = np.concatenate([frames_to_images(lay.frames(pv[t])) for pv in per_view])
             proprio = (start + t * drift).astype(np.float32) if views == 2 else None
             eps.append(ObservationSample(frames, INSTRUCTIONS[ep % len(INSTRUCTIONS)], proprio, ep, t))
         out.append(eps)

@@ -33,7 +33,7 @@ from jnd_patch.adapters import load_policy
 from jnd_patch.errors import JNDPatchError
 from jnd_patch.estimators.data import read_libero_hdf5
 from jnd_patch.layout import resolve_model
-from jnd_patch.tiny import frames_to_pixel_values, moving_object_frames
+from jnd_patch.tiny import PROPRIO_DIM, frames_to_images, images_to_frames, moving_object_frames
 
 DEFAULT_INSTRUCTION = "put the red block in the basket"
 
@@ -42,7 +42,7 @@ def synthetic_frames(count: int, views: int) -> list[np.ndarray]:
     """The tiny model's moving-object scenes (a different scene per view) as uint8 (views, 224, 224, 3)."""
     per_view = [[jnd_patch.VisualLayout().frames(pv)[0] for pv in moving_object_frames(count, seed=v)]
                 for v in range(views)]
-    return [to_uint8(torch.stack([per_view[v][t] for v in range(views)])) for t in range(count)]
+    return [frames_to_images(torch.stack([per_view[v][t] for v in range(views)])) for t in range(count)]
 
 
 def image_frames(paths: list[Path], views: int) -> list[np.ndarray]:
@@ -54,12 +54,9 @@ def image_frames(paths: list[Path], views: int) -> list[np.ndarray]:
     return [np.stack(imgs[i:i + views]) for i in range(0, len(imgs), views)]
 
 
-def to_uint8(frames: torch.Tensor) -> np.ndarray:
-    return (frames.permute(0, 2, 3, 1).clamp(0, 1).numpy() * 255).round().astype(np.uint8)
-
-
-def to_tensor(frames: np.ndarray) -> torch.Tensor:
-    return torch.from_numpy(np.ascontiguousarray(frames)).permute(0, 3, 1, 2).float() / 255.0
+def _proprio(policy, proprio: np.ndarray | None) -> np.ndarray | None:
+    """A policy that reads proprio gets zeros when the frames came without it."""
+    return np.zeros(PROPRIO_DIM, dtype=np.float32) if proprio is None and policy.uses_proprio else proprio
 
 
 def main() -> None:
@@ -122,12 +119,13 @@ def main() -> None:
 
     # The sheet: each frame's JND scores, straight from the estimator on the model's projected features.
     shown = observations[: args.count]
-    scores = [viz.jnd_scores(estimator, viz.visual_features(model, frames_to_pixel_values(to_tensor(f))), args.kind)
-              for f in shown]
+    pixels = [policy.model_inputs(list(f), instruction, _proprio(policy, p))["pixel_values"]
+              for f, p in zip(shown, proprios, strict=False)]
+    scores = [viz.frame_scores(model, estimator, layout, pv, args.kind) for pv in pixels]
     value_range = None
     if args.shared_range:
         value_range = (min(float(s.min()) for s in scores), max(float(s.max()) for s in scores))
-    cells = [viz.step_image(to_tensor(f), s, layout.grid, title=f"frame {i}: JND ({args.kind}) "
+    cells = [viz.step_image(images_to_frames(f), s, layout.grid, title=f"frame {i}: JND ({args.kind}) "
                             f"{float(s.min()):.3g}..{float(s.max()):.3g}", legend=False, value_range=value_range)
              for i, (f, s) in enumerate(zip(shown, scores, strict=True))]
     title = (f"Action-JND heatmaps ({args.kind} score; dark = action-sensitive, bright = tolerant) | model "
@@ -144,8 +142,7 @@ def main() -> None:
     recorder = viz.EpisodeRecorder(out_dir, every=1)
     with jnd_patch.apply(model, estimator, policy=args.policy, ratio=args.ratio, ranker=args.ranker) as handle:
         for t, frames in enumerate(steps):
-            proprio = proprios[t] if proprios[t] is not None or not policy.uses_proprio else np.zeros(8)
-            policy.predict(list(frames), instruction, proprio)
+            policy.predict(list(frames), instruction, _proprio(policy, proprios[t]))
             recorder.add(handle, t)
             s = handle.last_step
             n = 0 if s.selected is None else s.selected.numel()

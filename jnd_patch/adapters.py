@@ -38,7 +38,15 @@ from .errors import JNDPatchError
 from .flops import prefill_flops
 from .hooks import compat
 from .layout import LAYOUT_ATTR, VisualLayout, oft_layout, resolve_model
-from .tiny import ACTION_DIM, EMPTY_TOKEN, PROPRIO_DIM, TinyOFT, TinyOpenVLA, frames_to_pixel_values
+from .tiny import (
+    ACTION_DIM,
+    EMPTY_TOKEN,
+    PROPRIO_DIM,
+    TinyOFT,
+    TinyOpenVLA,
+    frames_to_pixel_values,
+    images_to_frames,
+)
 
 FAMILIES = ("openvla", "oft")
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
@@ -301,7 +309,7 @@ def _tiny_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
     layout = resolve_model(model, None).layout
 
     def inputs_fn(images: list[np.ndarray], instruction: str, proprio: np.ndarray | None) -> dict[str, Any]:
-        rgb = torch.from_numpy(np.stack(images)).permute(0, 3, 1, 2).float() / 255.0
+        rgb = images_to_frames(images)
         out = {"input_ids": torch.tensor([toy_prompt_ids(instruction)], device=device),
                "pixel_values": frames_to_pixel_values(rgb).to(device=device, dtype=dtype)}
         if family == "oft":  # no dataset statistics: the random model takes proprio as given

@@ -150,6 +150,16 @@ def frames_to_pixel_values(rgb: torch.Tensor) -> torch.Tensor:
     return torch.cat(chans)[None]
 
 
+def images_to_frames(images) -> torch.Tensor:
+    """uint8 images (views, H, W, 3) (array or list) -> (views, 3, H, W) float RGB in [0, 1]."""
+    return torch.from_numpy(np.ascontiguousarray(np.stack(list(images)))).permute(0, 3, 1, 2).float() / 255.0
+
+
+def frames_to_images(frames: torch.Tensor) -> np.ndarray:
+    """(views, 3, H, W) float RGB in [0, 1] -> uint8 images (views, H, W, 3)."""
+    return (frames.detach().float().cpu().clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
+
+
 def prompt_ids(n_text: int = 20, seed: int = 0) -> torch.Tensor:
     """A BOS + random-text prompt (token ids below the action range)."""
     g = torch.Generator().manual_seed(seed)

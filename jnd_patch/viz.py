@@ -26,7 +26,7 @@ import torch
 
 from .errors import JNDPatchError
 from .estimators import JNDEstimator
-from .tiny import frames_to_pixel_values
+from .tiny import frames_to_images, frames_to_pixel_values
 
 try:
     from PIL import Image, ImageDraw, ImageFont
@@ -134,8 +134,7 @@ def _check_scale(scale: int) -> int:
 
 
 def _view_arrays(frames: torch.Tensor, scale: int) -> list[np.ndarray]:
-    rgb = (frames.permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
-    return [_upsample(v, scale) for v in rgb]
+    return [_upsample(v, scale) for v in frames_to_images(frames)]
 
 
 def _tokens(idx: np.ndarray, grid: tuple[int, int]) -> list[tuple[int, int, int]]:

@@ -43,10 +43,6 @@ class ObservationSample:
     episode: int
     step: int
 
-    def frames_tensor(self) -> torch.Tensor:
-        """(views, 3, 224, 224) float RGB in [0, 1], what ``jnd_patch.tiny.frames_to_pixel_values`` takes."""
-        return torch.from_numpy(np.ascontiguousarray(self.frames)).permute(0, 3, 1, 2).float() / 255.0
-
 
 def _as_frames(frames: np.ndarray | torch.Tensor) -> np.ndarray:
     arr = frames.detach().cpu().numpy() if isinstance(frames, torch.Tensor) else np.asarray(frames)

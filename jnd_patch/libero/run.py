@@ -30,6 +30,7 @@ from ..errors import JNDPatchError
 from ..estimators import load_estimator
 from ..patch import PatchSettings, apply
 from ..rankers import RANKERS
+from ..tiny import images_to_frames
 from . import protocol
 from .env import LiberoTask, load_tasks
 from .metrics import TIMING_NAMES, QueryStats, QueryTimer, query_stats
@@ -133,7 +134,7 @@ def _record_frame(recorder: Any, policy: Policy, handle: Any, estimator: Any, ob
         return
     from ..viz import frame_scores
 
-    frames = torch.from_numpy(np.stack(ob.images)).permute(0, 3, 1, 2).float() / 255.0
+    frames = images_to_frames(ob.images)
     scores, note = None, ""
     if estimator is not None:
         pixel_values = policy.model_inputs(ob.images, ob.instruction, ob.proprio)["pixel_values"]
