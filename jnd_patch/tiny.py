@@ -24,6 +24,14 @@ from .layout import IMAGENET_MEAN, IMAGENET_STD
 ACTION_DIM = 7
 VOCAB = 32064  # OpenVLA's padded Llama-2 vocabulary; action tokens are ids 31744..31999
 N_BINS = 256
+EMPTY_TOKEN = 29871  # appended after "Out:" by predict_action, as at training time
+
+
+def with_empty_token(input_ids: torch.Tensor) -> torch.Tensor:
+    """Append 29871 as ``predict_action`` does (unless it is already there)."""
+    if bool(torch.all(input_ids[:, -1] == EMPTY_TOKEN)):
+        return input_ids
+    return torch.cat([input_ids, torch.full_like(input_ids[:, :1], EMPTY_TOKEN)], dim=1)
 
 
 def tiny_llama_config(layers: int = 12, hidden: int = 64, heads: int = 4, kv_heads: int = 2,
@@ -114,8 +122,7 @@ class TinyOpenVLA(nn.Module):
     def predict_action_tokens(self, input_ids: torch.Tensor, pixel_values: torch.Tensor,
                               attention_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Greedy decode of the 7 action tokens; returns (tokens (7,), logits (7, vocab))."""
-        if not torch.all(input_ids[:, -1] == 29871):  # predict_action appends the empty token
-            input_ids = torch.cat([input_ids, torch.full_like(input_ids[:, :1], 29871)], dim=1)
+        input_ids = with_empty_token(input_ids)
         out = self(input_ids, attention_mask=torch.ones_like(input_ids), pixel_values=pixel_values)
         tokens, logits = [], []
         for i in range(ACTION_DIM):
@@ -187,7 +194,6 @@ def moving_object_frames(steps: int, seed: int = 0, speed: int = 6) -> list[torc
 NUM_ACTIONS_CHUNK = 8  # OFT's LIBERO constants (prismatic.vla.constants); the layout reads them from here
 PROPRIO_DIM = 8  # eef position (3) + axis-angle (3) + gripper qpos (2)
 ACTION_SLOTS = NUM_ACTIONS_CHUNK * ACTION_DIM
-EMPTY_TOKEN = 29871  # appended after "Out:" by predict_action, as at training time
 STOP_INDEX = 2  # </s>, appended after the action slots (seen at training time)
 
 
@@ -299,8 +305,7 @@ class TinyOFT(nn.Module):
     def forward(self, input_ids: torch.Tensor, pixel_values: torch.Tensor, proprio: torch.Tensor,
                 attention_mask: torch.Tensor | None = None) -> TinyOFTOutput:
         """One parallel-decoding forward; ``attention_mask`` (all ones, unpadded) is accepted and unused."""
-        if not torch.all(input_ids[:, -1] == EMPTY_TOKEN):
-            input_ids = torch.cat([input_ids, torch.full_like(input_ids[:, :1], EMPTY_TOKEN)], dim=1)
+        input_ids = with_empty_token(input_ids)
         embeds = self.embed(input_ids, pixel_values, proprio)
         out = self.language_model.model(inputs_embeds=embeds, attention_mask=compat.full_attention_mask(embeds),
                                         use_cache=False)

@@ -36,13 +36,11 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import JNDPatchError
+from ..tiny import ACTION_DIM, N_BINS, with_empty_token
 from .model import JNDEstimator, token_scores
 
-ACTION_DIM = 7
-N_BINS = 256
 ACTION_TOKEN_END = 32000  # OpenVLA: token id = 32000 - digitize(a), so the bins are ids 31744..31999
 ACTION_TOKEN_START = ACTION_TOKEN_END - N_BINS
-EMPTY_TOKEN = 29871  # predict_action appends it before decoding the action
 SUPPORTS = ("bins", "vocab")
 
 
@@ -181,13 +179,6 @@ def greedy_action_tokens(vla: nn.Module, input_ids: torch.Tensor, pixel_values: 
     out = vla.generate(input_ids=input_ids, attention_mask=torch.ones_like(input_ids), pixel_values=pixel_values,
                        max_new_tokens=ACTION_DIM, do_sample=False)
     return out[:, -ACTION_DIM:]
-
-
-def with_empty_token(input_ids: torch.Tensor) -> torch.Tensor:
-    """Append 29871 as ``predict_action`` does (unless it is already there)."""
-    if bool(torch.all(input_ids[:, -1] == EMPTY_TOKEN)):
-        return input_ids
-    return torch.cat([input_ids, torch.full_like(input_ids[:, :1], EMPTY_TOKEN)], dim=1)
 
 
 class ActionResponse:
