@@ -31,7 +31,6 @@ from typing import Any
 
 import numpy as np
 import torch
-from packaging.version import Version
 from torch import nn
 
 from .errors import JNDPatchError
@@ -67,7 +66,6 @@ OFT_INSTALL = (
     "pip install git+https://github.com/moojink/openvla-oft.git "
     "'transformers @ git+https://github.com/moojink/transformers-openvla-oft.git'"
 )
-REMOTE_CODE_BREAKS = Version("4.50.0")
 _DTYPES = {"bf16": torch.bfloat16, "bfloat16": torch.bfloat16, "fp16": torch.float16, "float16": torch.float16,
            "fp32": torch.float32, "float32": torch.float32}
 
@@ -326,10 +324,11 @@ def _tiny_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
 
 
 def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtype, key: str | None) -> Policy:
-    if compat.VERSION >= REMOTE_CODE_BREAKS:
+    if not compat.remote_code_works():
         raise JNDPatchError(
-            f"OpenVLA's hub code (trust_remote_code) breaks on transformers >= {REMOTE_CODE_BREAKS} (NOTES section 1); "
-            f"this is {compat.VERSION}: install transformers==4.40.1 (OFT: its 4.40.1 fork, {OFT_INSTALL})"
+            f"OpenVLA's hub code (trust_remote_code) breaks on transformers >= {compat.REMOTE_CODE_BREAKS} "
+            f"(NOTES section 1); this is {compat.VERSION}: install transformers==4.40.1 (OFT: its 4.40.1 fork, "
+            f"{OFT_INSTALL})"
         )
     oft = family == "oft"
     heads = _import_oft_code() if oft else {}

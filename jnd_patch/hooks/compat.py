@@ -25,6 +25,7 @@ LAYER_RETURNS_TUPLE = VERSION < Version("4.54.0")
 CACHE_KWARGS = ("cache", "past_key_values", "past_key_value")
 CACHE_KWARG = "cache" if VERSION >= Version("5.24.0") else "past_key_values"
 ADDITIVE_4D_MASKS = VERSION >= Version("4.41.0")  # transformers PR #30348
+REMOTE_CODE_BREAKS = Version("4.50.0")  # OpenVLA's hub code (trust_remote_code) fails from here on
 
 __all__ = [
     "apply_rotary_pos_emb",
@@ -53,6 +54,11 @@ def check_version() -> None:
             f"{VERSION} may work but is untested",
             stacklevel=3,
         )
+
+
+def remote_code_works() -> bool:
+    """Whether OpenVLA's hub code (``trust_remote_code``) runs on this transformers (NOTES section 1)."""
+    return VERSION < REMOTE_CODE_BREAKS
 
 
 def find_cache(kwargs: dict[str, Any]) -> Any:
