@@ -103,9 +103,9 @@ def load_target(name: str, seed: int = 0, device: str | torch.device = "cpu",
         x = policy.model_inputs(list(sample.frames), sample.instruction, sample.proprio)
         return PolicyInputs(x["input_ids"], x["pixel_values"], x.get("proprio"))
 
-    lay = resolve_model(model, None).layout
-    return Target(model, inputs, name, lay.backbone, lay.views, resolve_model(model, None).decoder.config.hidden_size,
-                  lay.grid)
+    resolved = resolve_model(model, None)
+    lay = resolved.layout
+    return Target(model, inputs, name, lay.backbone, lay.views, resolved.decoder.config.hidden_size, lay.grid)
 
 
 def prepare_vla(vla: nn.Module, device: torch.device) -> nn.Module:
