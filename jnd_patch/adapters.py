@@ -47,7 +47,6 @@ from .tiny import (
     images_to_frames,
 )
 
-FAMILIES = ("openvla", "oft")
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 PROMPT = "In: What action should the robot take to {}?\nOut:"
 IMAGE_SHAPE = (224, 224, 3)
@@ -518,7 +517,6 @@ def _warn_if_causal() -> None:
 
 
 __all__ = [
-    "FAMILIES",
     "SUITES",
     "Policy",
     "detect_family",

@@ -135,7 +135,6 @@ def scale_layers(indices: tuple[int, ...], num_layers: int) -> tuple[int, ...]:
 class ResolvedModel:
     """The parts of a VLA the patch works on."""
 
-    top: nn.Module  # receives ``pixel_values`` (None for a plain language model)
     decoder: nn.Module  # the LlamaModel whose layers are patched
     layout: VisualLayout
 
@@ -156,7 +155,7 @@ def resolve_model(model: nn.Module, layout: VisualLayout | None) -> ResolvedMode
                 f"{type(model).__name__}.language_model is {type(lm).__name__}; jnd-patch patches "
                 "Llama decoders (LlamaForCausalLM) only"
             )
-        return ResolvedModel(model, lm.model, layout or declared_layout(model) or openvla_layout(model))
+        return ResolvedModel(lm.model, layout or declared_layout(model) or openvla_layout(model))
     if layout is None:
         raise UnsupportedModelError(
             f"{type(model).__name__} is not an OpenVLA-style VLA (vision_backbone + projector + "
@@ -164,15 +163,15 @@ def resolve_model(model: nn.Module, layout: VisualLayout | None) -> ResolvedMode
             "layout=jnd_patch.VisualLayout(start=..., grid=..., views=...)"
         )
     if isinstance(model, causal_lm):
-        return ResolvedModel(model, model.model, layout)
+        return ResolvedModel(model.model, layout)
     if isinstance(model, llama):
-        return ResolvedModel(model, model, layout)
+        return ResolvedModel(model, layout)
     for name in ("language_model", "model", "llm"):
         sub = getattr(model, name, None)
         if isinstance(sub, causal_lm):
-            return ResolvedModel(model, sub.model, layout)
+            return ResolvedModel(sub.model, layout)
         if isinstance(sub, llama):
-            return ResolvedModel(model, sub, layout)
+            return ResolvedModel(sub, layout)
     raise UnsupportedModelError(
         f"no Llama decoder found in {type(model).__name__}; jnd-patch supports Llama-based VLAs "
         "(a LlamaForCausalLM at .language_model, .model or .llm)"

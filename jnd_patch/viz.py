@@ -375,7 +375,7 @@ def render_step(handle: PatchHandle, pixel_values: torch.Tensor | None = None, *
     if step is None:
         raise JNDPatchError("nothing to render: handle.last_step is None (call the patched model first)")
     frames = _step_frames(handle, pixel_values)
-    pruning = bool(getattr(handle.settings, "pruning", step.policy == "budgeted"))
+    pruning = handle.settings.pruning
     kind = "abs" if pruning else "rel"
     scores = step.scores
     what = f"JND score ({kind})" if step.ranker == "jnd" else f"{step.ranker} order score"
@@ -408,7 +408,7 @@ def _frame_jnd_scores(handle: PatchHandle, frames: torch.Tensor, pixel_values: t
     """
     pv = pixel_values if pixel_values is not None else frames_to_pixel_values(frames.cpu())
     return frame_scores(handle.model, handle.estimator, handle.layout, pv, kind,
-                        views=getattr(handle.settings, "compress_views", None))
+                        views=handle.settings.compress_views)
 
 
 def frame_scores(model: torch.nn.Module, estimator: JNDEstimator | None, layout: VisualLayout,

@@ -35,6 +35,7 @@ from . import protocol
 from .env import LiberoTask, load_tasks
 from .metrics import TIMING_NAMES, QueryStats, QueryTimer, query_stats
 from .records import (
+    EPISODE_GLOB,
     append_record,
     episode_key,
     file_digest,
@@ -201,15 +202,14 @@ def check_config(cfg: RolloutConfig) -> None:
     if not cfg.policies:
         raise JNDPatchError("--policy: name at least one of none, soft, strict_guarded, budgeted")
     compress = [s for s in cfg.settings() if s.policy != VANILLA]
-    unknown = sorted(set(cfg.options) - set(PatchSettings.__dataclass_fields__) - {"seed"})
+    unknown = sorted(set(cfg.options) - set(PatchSettings.__dataclass_fields__))
     if unknown:
         raise JNDPatchError(f"--option: unknown option(s) {unknown}; see jnd_patch.PatchSettings")
     for s in compress:
         if s.ranker not in RANKERS:
             raise JNDPatchError(f"--ranker: unknown ranker {s.ranker!r}; use one of {sorted(RANKERS)}")
         try:
-            PatchSettings(policy=s.policy, ratio=s.ratio, ranker=s.ranker,
-                          **{k: v for k, v in cfg.options.items() if k != "seed"})
+            PatchSettings(policy=s.policy, ratio=s.ratio, ranker=s.ranker, **cfg.options)
         except (TypeError, ValueError) as exc:  # a wrongly typed --option value
             raise JNDPatchError(f"setting {s.label} with --option {cfg.options}: {exc}") from exc
         except JNDPatchError as exc:
@@ -549,7 +549,7 @@ def merge_results(out_dir: str | Path) -> tuple[list[dict[str, Any]], str]:
     """Merge every shard's JSONL in ``out_dir`` into results.json and results.md; prints a warning
     for each missing shard file and each row with fewer episodes than the others."""
     out_dir = Path(out_dir)
-    if not any(out_dir.glob("episodes*.jsonl")):
+    if not any(out_dir.glob(EPISODE_GLOB)):
         raise JNDPatchError(f"--merge: no episodes*.jsonl in {out_dir}; run the rollouts with --out {out_dir} first")
     rows, text = write_results(out_dir)
     for name in missing_shards(out_dir):
