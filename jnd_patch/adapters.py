@@ -15,7 +15,8 @@ Real checkpoints follow the public evaluation code (``openvla/openvla``
 ``action_head--*_checkpoint.pt`` (L1 regression) and ``proprio_projector--*_checkpoint.pt``
 files (``torch.load(weights_only=True)``, DDP ``module.`` prefixes stripped), and needs the
 ``openvla-oft`` code (``prismatic``) plus its transformers fork for bidirectional attention.
-They need the hub or a downloaded directory and cannot be exercised offline.
+They need the hub or a downloaded directory and cannot be exercised offline. An OFT policy
+also carries ``training_model`` (:class:`OFTTrainingModel`) for estimator training.
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from .errors import JNDPatchError
+from .errors import JNDPatchError, UnsupportedModelError
 from .flops import prefill_flops
 from .hooks import compat
 from .layout import LAYOUT_ATTR, VisualLayout, oft_layout, resolve_model
@@ -45,6 +46,7 @@ from .tiny import (
     TinyOpenVLA,
     frames_to_pixel_values,
     images_to_frames,
+    with_empty_token,
 )
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
@@ -97,6 +99,8 @@ class Policy:
     predictor: Predictor = field(repr=False)
     prompt_ids: Callable[[str], list[int]] = field(repr=False)
     rebind: Callable[[str | None], Policy] | None = field(default=None, repr=False)  # real checkpoints
+    # real OFT: a module with ``.projector`` and a differentiable ``action_chunk`` (estimator training)
+    training_model: nn.Module | None = field(default=None, repr=False)
 
     def for_suite(self, suite: str | None = None, unnorm_key: str | None = None) -> Policy:
         """This policy with the dataset statistics of ``suite`` (or ``unnorm_key``): the same model,
@@ -342,7 +346,7 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
     stats = _checkpoint_file(name, "dataset_statistics.json", required=False) if oft or local else None
     if stats is not None:
         vla.norm_stats = json.loads(Path(stats).read_text())
-    action_head = proprio_projector = None
+    action_head = proprio_projector = training_model = None
     if oft:
         vla.vision_backbone.set_num_images_in_input(2)
         llm_dim = vla.config.text_config.hidden_size
@@ -357,6 +361,8 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
         _warn_if_causal()
     vla = vla.to(device).eval()
     layout = resolve_model(vla, None).layout
+    if oft:
+        training_model = OFTTrainingModel(vla, action_head, proprio_projector)
 
     def ids(instruction: str) -> list[int]:
         out = processor.tokenizer(prompt(instruction))["input_ids"]
@@ -389,9 +395,85 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
         return Policy(name=name, family=family, model=vla, layout=layout, views=layout.views,
                       chunk=layout.action_slots // ACTION_DIM if oft else 1, uses_proprio=oft, unnorm_key=unnorm,
                       device=device, dtype=dtype, inputs_fn=inputs_fn, predictor=predictor, prompt_ids=ids,
-                      rebind=bind)
+                      rebind=bind, training_model=training_model)
 
     return bind(key)
+
+
+# ---- OFT estimator training ------------------------------------------------------------
+IGNORE_INDEX = -100  # prismatic's label for "no loss here"; predict_action starts from all-IGNORE labels
+OFT_ACTION_METHODS = ("_prepare_input_for_action_prediction", "_prepare_labels_for_action_prediction",
+                      "get_input_embeddings", "_process_action_masks", "_process_vision_features",
+                      "_process_proprio_features", "_build_multimodal_attention")
+
+
+class OFTTrainingModel(nn.Module):
+    """A real OpenVLA-OFT checkpoint with a differentiable ``action_chunk`` (Action-JND training).
+
+    OFT's ``predict_action`` returns numpy actions (its L1 branch detaches inside
+    ``_regression_or_discrete_prediction``), so the estimator's loss cannot backpropagate
+    through it. ``action_chunk`` makes the same calls as ``predict_action`` with an
+    L1-regression head, proprio on and no FiLM, in the same order (moojink/openvla-oft
+    ``prismatic/extern/hf/modeling_prismatic.py``), and returns the head's normalised
+    (1, 8, 7) chunk before the numpy conversion and un-normalisation. ``projector``,
+    ``vision_backbone`` and ``language_model`` are the VLA's own modules, so the training hook
+    on ``projector`` perturbs the visual tokens the decoder sees.
+
+    Written against the public OFT code and tested only on a stand-in with its method API:
+    NOT yet run against real OFT weights.
+    """
+
+    def __init__(self, vla: nn.Module, action_head: nn.Module, proprio_projector: nn.Module) -> None:
+        super().__init__()
+        missing = [m for m in OFT_ACTION_METHODS if not callable(getattr(vla, m, None))]
+        if missing or not callable(getattr(action_head, "predict_action", None)):
+            raise UnsupportedModelError(
+                f"{type(vla).__name__} lacks OpenVLA-OFT's parallel-decoding methods {missing or ''} (or the action "
+                f"head has no predict_action): OFTTrainingModel wraps moojink/openvla-oft's modeling code; install "
+                f"it ({OFT_INSTALL}) and load the checkpoint with trust_remote_code=True"
+            )
+        self.vla, self.action_head, self.proprio_projector = vla, action_head, proprio_projector
+        setattr(self, LAYOUT_ATTR, resolve_model(vla, None).layout)
+
+    @property
+    def projector(self) -> nn.Module:
+        return self.vla.projector
+
+    @property
+    def vision_backbone(self) -> nn.Module:
+        return self.vla.vision_backbone
+
+    @property
+    def language_model(self) -> nn.Module:
+        return self.vla.language_model
+
+    def action_chunk(self, input_ids: torch.Tensor, pixel_values: torch.Tensor,
+                     proprio: torch.Tensor) -> torch.Tensor:
+        """Differentiable normalised actions (1, 8, 7) for LIBERO; batch 1, unpadded prompt (BOS first)."""
+        vla = self.vla
+        input_ids = with_empty_token(input_ids)  # predict_action appends 29871 after "Out:"
+        attention_mask = torch.ones_like(input_ids)
+        labels = torch.full_like(input_ids, IGNORE_INDEX)
+        num_prompt_tokens = input_ids.shape[-1] - 1  # without BOS
+        input_ids, attention_mask = vla._prepare_input_for_action_prediction(input_ids, attention_mask)
+        labels = vla._prepare_labels_for_action_prediction(labels, input_ids)
+        input_embeddings = vla.get_input_embeddings()(input_ids)
+        all_actions_mask = vla._process_action_masks(labels)
+        language_embeddings = input_embeddings[~all_actions_mask].reshape(
+            input_embeddings.shape[0], -1, input_embeddings.shape[2])
+        patches = vla._process_vision_features(pixel_values, language_embeddings, False)
+        proprio = proprio.to(patches.device, dtype=patches.dtype)
+        patches = vla._process_proprio_features(patches, proprio, self.proprio_projector)
+        num_patches = patches.shape[1]  # = OFT's get_num_patches() * get_num_images_in_input() + 1 (proprio)
+        # _regression_or_discrete_prediction up to the action head, without its numpy conversion
+        input_embeddings = input_embeddings * ~all_actions_mask.unsqueeze(-1)
+        embeds, mask = vla._build_multimodal_attention(input_embeddings, patches, attention_mask)
+        out = vla.language_model(input_ids=None, attention_mask=mask, position_ids=None, past_key_values=None,
+                                 inputs_embeds=embeds, labels=None, use_cache=None, output_attentions=False,
+                                 output_hidden_states=True, return_dict=True)
+        lo = num_patches + num_prompt_tokens
+        hidden = out.hidden_states[-1][:, lo:lo + getattr(self, LAYOUT_ATTR).action_slots]
+        return self.action_head.predict_action(hidden)  # (B, chunk, action dim)
 
 
 def _auto_classes() -> tuple[Any, Any]:
@@ -518,6 +600,7 @@ def _warn_if_causal() -> None:
 
 __all__ = [
     "SUITES",
+    "OFTTrainingModel",
     "Policy",
     "detect_family",
     "detect_family_dir",

@@ -335,3 +335,52 @@ def test_hub_failures_name_the_checkpoint_and_the_fix(monkeypatch):
     with pytest.raises(JNDPatchError, match=r"processor of checkpoint 'openvla/openvla-7b-finetuned-libero-10'.*"
                                             r"couldn't connect.*--local-dir"):
         ad.load_policy("openvla/openvla-7b-finetuned-libero-10")
+
+
+def test_local_oft_dir_wires_its_components_into_the_training_model(monkeypatch, tmp_path):
+    """A real OFT checkpoint's Policy trains through ``OFTTrainingModel`` over the loaded VLA, head and projector
+    (wiring only: ``tests/test_training.py`` runs the model on a stand-in with OFT's method API)."""
+    from types import SimpleNamespace
+
+    from jnd_patch.tiny import TinyOFT, TinyProprioProjector, tiny_llama_config
+
+    class FakeOFTCode(TinyOFT):  # OFT's class, as far as loading and OFTTrainingModel's method check go
+        def __init__(self) -> None:
+            super().__init__(config=tiny_llama_config(layers=2))
+            self.config = SimpleNamespace(text_config=self.language_model.config)
+            self.vision_backbone.set_num_images_in_input = lambda n: None
+            self.norm_stats = {"bridge_orig": {}}
+
+        def _unused(self, *args):
+            raise AssertionError("loading must not run the model")
+
+        get_input_embeddings = _prepare_labels_for_action_prediction = _process_action_masks = _unused
+        _process_vision_features = _process_proprio_features = _build_multimodal_attention = _unused
+
+    class AutoModelForVision2Seq:
+        @staticmethod
+        def from_pretrained(name, **kw):
+            return FakeOFTCode()
+
+    heads = dict(L1RegressionActionHead=TinyL1RegressionActionHead, ProprioProjector=TinyProprioProjector,
+                 ACTION_DIM=7, NUM_ACTIONS_CHUNK=8, PROPRIO_DIM=8)
+    torch.manual_seed(5)
+    saved = {"action_head": TinyL1RegressionActionHead(64, 64), "proprio_projector": TinyProprioProjector(64)}
+    for part, module in saved.items():
+        torch.save({f"module.{k}": v for k, v in module.state_dict().items()}, tmp_path / f"{part}--5_checkpoint.pt")
+    (tmp_path / "config.json").write_text(json.dumps({"model_type": "openvla"}))
+    (tmp_path / "dataset_statistics.json").write_text(json.dumps({"libero_10_no_noops": {}}))
+    monkeypatch.setattr(compat, "VERSION", Version("4.40.1"))
+    monkeypatch.setattr(ad, "_import_oft_code", lambda: heads)
+    monkeypatch.setattr(ad, "_auto_classes", lambda: (SimpleNamespace(from_pretrained=lambda n, **kw: None),
+                                                      AutoModelForVision2Seq))
+    with pytest.warns(UserWarning, match="trained bidirectional"):
+        policy = ad.load_policy(str(tmp_path))
+    model = policy.training_model
+    assert policy.family == "oft" and isinstance(model, ad.OFTTrainingModel) and model.vla is policy.model
+    assert model.projector is policy.model.projector and model.jnd_layout == policy.layout
+    for part, module in saved.items():
+        loaded = getattr(model, part).state_dict()
+        assert all(torch.equal(v, loaded[k]) for k, v in module.state_dict().items())
+    assert policy.for_suite("libero_10").training_model is model  # one model per checkpoint, whatever the suite
+    assert ad.load_policy("tiny-oft").training_model is None  # the tiny models are their own training models

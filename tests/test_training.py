@@ -1,14 +1,16 @@
 """Estimator training: objective, shards, HDF5 demos, the training loop, checkpoints and resume."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 import torch
+from transformers import LlamaForCausalLM
 
 import jnd_patch
-from jnd_patch import JNDEstimator, JNDPatchError, load_estimator
-from jnd_patch.adapters import toy_prompt_ids
+from jnd_patch import JNDEstimator, JNDPatchError, UnsupportedModelError, adapters, load_estimator
+from jnd_patch.adapters import OFTTrainingModel, toy_prompt_ids
 from jnd_patch.estimators import train as train_module
 from jnd_patch.estimators.data import (
     ObservationSample,
@@ -26,11 +28,22 @@ from jnd_patch.estimators.objective import (
     continuous_action_l1,
     discrete_action_kl,
     jnd_loss,
+    projector_hook,
 )
 from jnd_patch.estimators.train import TrainConfig, load_target, main, optimizer_path, train
-from jnd_patch.layout import VisualLayout
+from jnd_patch.hooks import compat
+from jnd_patch.layout import VisualLayout, resolve_model
 from jnd_patch.libero import preprocess_image
-from jnd_patch.tiny import moving_object_frames, tiny_llama_config
+from jnd_patch.tiny import (
+    ACTION_SLOTS,
+    STOP_INDEX,
+    TinyOFT,
+    moving_object_frames,
+    prompt_ids,
+    random_pixel_values,
+    random_proprio,
+    tiny_llama_config,
+)
 
 
 def small_target(seed: int = 0):
@@ -341,3 +354,123 @@ def test_collect_writes_what_the_policy_saw(tmp_path, monkeypatch):
         assert r.instruction == "pick up the black bowl"
     desc = describe_shards(tmp_path / "c")["sources"][0]
     assert desc["source"] == "libero-rollout" and desc["model"] == "tiny-oft" and desc["tasks"] == [3]
+
+
+# ---- real OFT checkpoints: OFTTrainingModel on a stand-in with OFT's private-method API ----------
+OFT_CALLS = ["_prepare_input_for_action_prediction", "_prepare_labels_for_action_prediction", "get_input_embeddings",
+             "_process_action_masks", "_process_vision_features", "_process_proprio_features",
+             "_build_multimodal_attention", "language_model"]
+ACTION_TOKEN_BEGIN = ACTION_TOKEN_START - 1  # prismatic.vla.constants.ACTION_TOKEN_BEGIN_IDX (Llama 2)
+
+
+class _BidirectionalLM(LlamaForCausalLM):
+    """OFT's transformers fork: the 2D all-ones mask OFT passes runs bidirectional."""
+
+    def forward(self, *args, attention_mask=None, inputs_embeds=None, **kwargs):
+        assert attention_mask is not None and bool(attention_mask.all()) and attention_mask.dim() == 2
+        return super().forward(*args, attention_mask=compat.full_attention_mask(inputs_embeds),
+                               inputs_embeds=inputs_embeds, **kwargs)
+
+
+class StandInOFT(torch.nn.Module):
+    """``OpenVLAForActionPrediction``'s private methods (openvla-oft main-branch signatures) over a TinyOFT's
+    modules, logging their calls. The action head and proprio projector stay outside, as in OFT."""
+
+    def __init__(self, tiny: TinyOFT) -> None:
+        super().__init__()
+        self.calls: list[str] = []
+        self.vision_backbone, self.projector = tiny.vision_backbone, tiny.projector
+        self.language_model = _BidirectionalLM(tiny.config)
+        self.language_model.load_state_dict(tiny.language_model.state_dict())
+        self.language_model.register_forward_pre_hook(lambda m, a: self.calls.append("language_model"))
+
+    def _prepare_input_for_action_prediction(self, input_ids, attention_mask):
+        self.calls.append("_prepare_input_for_action_prediction")
+        slots = torch.ones(input_ids.shape[0], ACTION_SLOTS, dtype=input_ids.dtype)
+        input_ids = torch.cat([input_ids, slots, torch.full_like(input_ids[:, :1], STOP_INDEX)], dim=-1)
+        ext = torch.ones(attention_mask.shape[0], input_ids.shape[-1] - attention_mask.shape[-1]).to(attention_mask)
+        return input_ids, torch.cat([attention_mask, ext], dim=-1)
+
+    def _prepare_labels_for_action_prediction(self, labels, input_ids):
+        self.calls.append("_prepare_labels_for_action_prediction")
+        ext = torch.full((labels.shape[0], input_ids.shape[-1] - labels.shape[-1]), ACTION_TOKEN_BEGIN + 1).to(labels)
+        labels = torch.cat([labels, ext], dim=-1)
+        labels[:, -1] = STOP_INDEX
+        return labels
+
+    def get_input_embeddings(self):
+        self.calls.append("get_input_embeddings")
+        return self.language_model.get_input_embeddings()
+
+    def _process_action_masks(self, labels):
+        self.calls.append("_process_action_masks")
+        return (labels != adapters.IGNORE_INDEX) & (labels > ACTION_TOKEN_BEGIN)  # the 56 slots, not </s>
+
+    def _process_vision_features(self, pixel_values, language_embeddings=None, use_film=False):
+        self.calls.append("_process_vision_features")
+        assert not use_film and language_embeddings.dim() == 3
+        return self.projector(self.vision_backbone(pixel_values))
+
+    def _process_proprio_features(self, projected_patch_embeddings, proprio, proprio_projector):
+        self.calls.append("_process_proprio_features")
+        proprio = proprio.reshape(projected_patch_embeddings.shape[0], -1)
+        return torch.cat([projected_patch_embeddings, proprio_projector(proprio)[:, None]], dim=1)
+
+    def _build_multimodal_attention(self, input_embeddings, projected_patch_embeddings, attention_mask):
+        self.calls.append("_build_multimodal_attention")
+        embeds = torch.cat([input_embeddings[:, :1], projected_patch_embeddings, input_embeddings[:, 1:]], dim=1)
+        patch_mask = torch.ones(projected_patch_embeddings.shape[:2]).to(attention_mask)
+        return embeds, torch.cat([attention_mask[:, :1], patch_mask, attention_mask[:, 1:]], dim=1)
+
+
+# OFT's call passes past_key_values=None, which transformers 5.x renames (OFT itself runs on its 4.40.1 fork)
+OFT_CALL_WARNING = "ignore:`past_key_values` is deprecated:FutureWarning"
+
+
+@pytest.fixture(scope="module")
+def stand_in_oft():
+    tiny = TinyOFT(config=tiny_llama_config(layers=2), seed=0)
+    vla = StandInOFT(tiny)
+    return tiny, vla, OFTTrainingModel(vla, tiny.action_head, tiny.proprio_projector)
+
+
+@pytest.mark.filterwarnings(OFT_CALL_WARNING)
+def test_oft_training_model_follows_predict_action(stand_in_oft):
+    tiny, vla, model = stand_in_oft
+    ids, pixels, proprio = prompt_ids(12, seed=1), random_pixel_values(2, views=2), random_proprio(3)[None]
+    vla.calls.clear()
+    chunk = model.action_chunk(ids, pixels, proprio)
+    assert vla.calls == OFT_CALLS and chunk.shape == (1, 8, 7)
+    # TinyOFT mirrors OFT's predict_action (zeroed slots, bidirectional, read-out offsets): same actions
+    torch.testing.assert_close(chunk, tiny.action_chunk(ids, pixels, proprio), rtol=1e-4, atol=1e-5)
+    assert model.projector is vla.projector and resolve_model(model, None).layout == resolve_model(vla, None).layout
+    # differentiable w.r.t. the projector output, through both views' tokens
+    add = torch.zeros(1, 512, tiny.config.hidden_size, requires_grad=True)
+    with projector_hook(model, add=add):
+        model.action_chunk(ids, pixels, proprio).square().sum().backward()
+    assert add.grad[0, :256].abs().sum() > 0 and add.grad[0, 256:].abs().sum() > 0
+    with pytest.raises(UnsupportedModelError, match="_prepare_labels_for_action_prediction"):
+        OFTTrainingModel(tiny, tiny.action_head, tiny.proprio_projector)  # OFT-shaped, not OFT's code
+
+
+@pytest.mark.filterwarnings(OFT_CALL_WARNING)
+def test_load_target_trains_real_oft_through_training_model(stand_in_oft, monkeypatch):
+    tiny, vla, model = stand_in_oft
+    base = adapters.load_policy("tiny-oft")  # its toy tokenizer / pixel / proprio glue stands in for the processor
+    real = dataclasses.replace(base, name="org/oft", model=vla, training_model=model)
+    monkeypatch.setattr(adapters, "load_policy", lambda name, **kw: real)
+    target = load_target("org/oft")
+    assert target.model is model and (target.views, target.dim, target.backbone) == (2, 64, "openvla_oft")
+    sample = ObservationSample(np.concatenate([synthetic_frames(1, 4)[0], synthetic_frames(1, 5)[0]]), "open it",
+                               np.linspace(-1, 1, 8).astype(np.float32), 0, 0)
+    est = fresh_estimator(target)
+    model.zero_grad(set_to_none=True)  # the previous test backpropagated into the unfrozen stand-in
+    vla_model = train_module.prepare_vla(target.model, torch.device("cpu"))
+    terms = jnd_loss(vla_model, est, target.inputs(sample), Objective(lambda_mag=(3e-4, 5e-4)))
+    assert terms.d_act[0] > 0 and terms.d_act[1] > 0
+    terms.loss.backward()
+    assert all(any(p.grad is not None and p.grad.any() for p in v.parameters()) for v in est.views)
+    assert all(p.grad is None for p in model.parameters())
+    monkeypatch.setattr(adapters, "load_policy", lambda name, **kw: dataclasses.replace(real, training_model=None))
+    with pytest.raises(JNDPatchError, match="no training_model"):
+        load_target("org/oft")

@@ -81,14 +81,15 @@ def load_target(name: str, seed: int = 0, device: str | torch.device = "cpu",
 
     Observations become model inputs through the policy's own ``model_inputs`` (processor,
     proprio normalisation), exactly as in its rollouts. ``config`` swaps a tiny model for one
-    of another size (tests). A real OFT checkpoint needs the policy to expose a
-    ``training_model``: a module with ``.projector`` and a differentiable ``action_chunk``.
+    of another size (tests). A real OFT checkpoint trains through the policy's
+    ``training_model`` (``jnd_patch.adapters.OFTTrainingModel``: the VLA's ``.projector`` and a
+    differentiable ``action_chunk``); the tiny models are their own training models.
     """
     from .. import tiny
     from ..adapters import TINY, load_policy
 
     policy = load_policy(name, device=device, seed=seed)
-    model = getattr(policy, "training_model", None) or policy.model
+    model = policy.model if policy.training_model is None else policy.training_model
     if config is not None:
         if name not in TINY:
             raise JNDPatchError(f"config= only resizes the tiny models, not {name!r}")
