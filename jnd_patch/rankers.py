@@ -23,10 +23,10 @@ class RankInputs:
     """Everything a ranker may read for one control step (N = visual tokens of all views).
 
     The attention fields are head-mean softmax probabilities computed by the plugin from q
-    and k of the previous step's prefill at layer K-1 (K = the compression layer), restricted
-    to the N visual keys (not renormalised over them: each row's visual mass is what SparseVLM's
-    raters are chosen by). They are None when no previous step exists (or the caller does not
-    record them); the attention rankers then fall back and append to ``notes``.
+    and k at layer K-1 (K = the compression layer) of the same forward, restricted to the N
+    visual keys (not renormalised over them: each row's visual mass is what SparseVLM's raters
+    are chosen by). They are None when the caller does not record them; the attention rankers
+    then fall back and append to ``notes``.
     """
 
     features: torch.Tensor  # (N, D) projected visual tokens of this step
@@ -66,9 +66,8 @@ def fastv_scores(last_row: torch.Tensor) -> torch.Tensor:
 
     Rule of the shipped code (``pkunlp-icler/FastV``, ``modeling_llama.py``): head-mean
     attention of layer K-1, last query row, sliced to the image tokens, TopK kept. As a
-    compression order: lowest attention compressed first. The code takes the row from the
-    same forward; under KV reuse the decision precedes the forward, so the caller passes the
-    previous step's row.
+    compression order: lowest attention compressed first. As in the code, the row comes from
+    the same forward: the plugin decides at layer K from the row it recorded at layer K-1.
     """
     return -last_row.float()
 
@@ -169,7 +168,7 @@ def _fastv(x: RankInputs) -> torch.Tensor:
     n = x.features.shape[0]
     if x.last_row is None:
         # FastV's code with no earlier layer to read (K = 0) keeps a random subset.
-        x.notes.append("fastv: no last-row attention yet (no previous prefill); random order, as FastV does at K=0")
+        x.notes.append("fastv: no layer K-1 last-row attention given; random order, as FastV does at K=0")
         return _random(x)
     _check_row("last_row", x.last_row, n)
     return fastv_scores(x.last_row).to(x.features.device)
@@ -178,7 +177,7 @@ def _fastv(x: RankInputs) -> torch.Tensor:
 def _sparsevlm(x: RankInputs) -> torch.Tensor:
     n = x.features.shape[0]
     if x.text_rows is None:
-        x.notes.append("sparsevlm: no text-row attention yet (no previous prefill); random order (no raters)")
+        x.notes.append("sparsevlm: no layer K-1 text-row attention given; random order (no raters)")
         return _random(x)
     _check_rows("text_rows", x.text_rows, n)
     raters = sparsevlm_raters(x.text_rows)
@@ -208,7 +207,7 @@ RANKERS: dict[str, Callable[[RankInputs], torch.Tensor]] = {
     "divprune": _divprune,
 }
 NEEDS_ESTIMATOR = {"jnd"}
-NEEDS_ATTENTION = frozenset({"fastv", "sparsevlm"})  # read the previous step's attention rows at layer K-1
+NEEDS_ATTENTION = frozenset({"fastv", "sparsevlm"})  # read this forward's attention rows at layer K-1
 
 
 def check_ranker(name: str, estimator: JNDEstimator | None) -> None:
