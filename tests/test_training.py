@@ -312,6 +312,10 @@ def test_libero_hdf5_reader(tmp_path):
     rows = [r for p in paths for r in read_shard(p)]
     assert len(rows) == 6 and {r.instruction for r in rows} == {"turn on the stove please"}
     assert sorted({r.episode for r in rows}) == [0, 1, 2, 3] and rows[0].frames.shape == (1, 224, 224, 3)
+    only = convert_libero_hdf5([path], tmp_path / "split", views=1, demos=[1])
+    assert {(r.episode, r.step) for p in only for r in read_shard(p)} == {(1, 0), (1, 1)}
+    with pytest.raises(JNDPatchError, match=r"no demos \[5\]"):
+        list(read_libero_hdf5(path, demos=[0, 5]))
     with pytest.raises(JNDPatchError, match="lacks"):
         with h5py.File(tmp_path / "bad.hdf5", "w") as f:
             f.create_group("data/demo_0/obs")

@@ -244,7 +244,8 @@ def _instruction_from(h5file, path: Path) -> str:
 
 
 def read_libero_hdf5(path: str | os.PathLike, *, views: int = 1, instruction: str | None = None,
-                     every: int = 1, episode_offset: int = 0, crop: bool = True) -> Iterator[ObservationSample]:
+                     every: int = 1, episode_offset: int = 0, crop: bool = True,
+                     demos: Sequence[int] | None = None) -> Iterator[ObservationSample]:
     """Observations of a LIBERO demonstration file (``data/demo_i/obs/...``), demo by demo.
 
     Views: ``agentview_rgb`` (primary) and, for ``views=2``, ``eye_in_hand_rgb`` (wrist).
@@ -253,7 +254,9 @@ def read_libero_hdf5(path: str | os.PathLike, *, views: int = 1, instruction: st
     file's ``problem_info`` attribute, else from its name. ``every`` keeps every k-th step;
     episode ids are ``episode_offset + demo index``. Images go through the rollouts' own
     preprocessing (``jnd_patch.libero.preprocess_image``: rotate 180, JPEG, Lanczos to 224,
-    ``crop``: the 90 % center crop), so demo frames and collected frames look alike.
+    ``crop``: the 90 % center crop), so demo frames and collected frames look alike. ``demos``
+    keeps only these demo indices (``demo_i``), e.g. a policy's training split, so held-out
+    demonstrations stay unseen.
     """
     from ..libero.protocol import preprocess_image
 
@@ -268,8 +271,14 @@ def read_libero_hdf5(path: str | os.PathLike, *, views: int = 1, instruction: st
         if "data" not in f:
             raise JNDPatchError(f"{path} is not a LIBERO demonstration file (no 'data' group)")
         text = instruction or _instruction_from(f, path)
-        demos = sorted((k for k in f["data"] if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
-        for name in demos:
+        names = sorted((k for k in f["data"] if k.startswith("demo_")), key=lambda k: int(k.split("_")[1]))
+        if demos is not None:
+            wanted = {int(i) for i in demos}
+            absent = sorted(wanted - {int(k.split("_")[1]) for k in names})
+            if absent:
+                raise JNDPatchError(f"{path} has no demos {absent}; it holds demo_0..demo_{len(names) - 1}")
+            names = [k for k in names if int(k.split("_")[1]) in wanted]
+        for name in names:
             obs = f["data"][name]["obs"]
             missing = [v for v in LIBERO_VIEWS[:views] if v not in obs]
             if missing:
@@ -295,15 +304,19 @@ def _libero_proprio(obs) -> np.ndarray | None:
 
 
 def convert_libero_hdf5(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *, views: int = 1,
-                        every: int = 1, crop: bool = True, shard_size: int = 256) -> list[Path]:
-    """LIBERO demonstration files -> observation shards (episode ids unique across files)."""
+                        every: int = 1, crop: bool = True, shard_size: int = 256,
+                        demos: Sequence[int] | None = None) -> list[Path]:
+    """LIBERO demonstration files -> observation shards (episode ids unique across files).
+
+    ``demos``: keep only these demo indices of every file (see :func:`read_libero_hdf5`).
+    """
     desc = {"source": "libero-hdf5", "files": [Path(p).name for p in paths], "views": views, "every": every,
-            "crop": crop}
+            "crop": crop, "demos": None if demos is None else sorted(int(i) for i in demos)}
     offset = 0
     with ShardWriter(out_dir, shard_size=shard_size, description=desc) as writer:
         for p in paths:
             top = -1
-            for s in read_libero_hdf5(p, views=views, every=every, episode_offset=offset, crop=crop):
+            for s in read_libero_hdf5(p, views=views, every=every, episode_offset=offset, crop=crop, demos=demos):
                 writer.add(s.frames, s.instruction, s.proprio, episode=s.episode, step=s.step)
                 top = max(top, s.episode)
             offset = top + 1 if top >= offset else offset
