@@ -10,7 +10,8 @@ the patched prefill's own KV cache, whose per-layer lengths are the patch's. ``o
 patched`` is the plugin's efficiency; ``patched - oracle`` is what the plugin costs.
 
 A second oracle for KV reuse, *oracle + stale keys*, also attends to the reused keys /
-values (one concatenation per layer, no mask): what reuse cannot avoid. ``patched - (oracle
+values through the patch's own mask (one concatenation per layer; the mask is built outside
+the timing): what reuse cannot avoid. ``patched - (oracle
 + stale keys)`` is then what the plugin's code costs (per action: plus the decode steps'
 ``patched - oracle``). For pruning and vanilla both oracles are the same run.
 
@@ -151,8 +152,47 @@ def observed_rows(decoder: nn.Module, fn: Callable[[], Any]) -> list[int]:
 
 
 # ---- the oracle -------------------------------------------------------------------------------
+@dataclass
+class StaleKeys:
+    """What one layer's attention reads besides its own rows under KV reuse (oracle + stale keys)."""
+
+    block: torch.Tensor  # (1, kv heads, reused, head dim): stands for the reused keys and values
+    mask: torch.Tensor | None  # (rows, reused + rows), True = attend: the patch's causal mask; None: all
+
+
+def stale_keys(decoder: nn.Module, like: torch.Tensor, kept: list[torch.Tensor | None],
+               reused_pos: list[torch.Tensor | None], causal: bool) -> list[StaleKeys | None]:
+    """Per layer: the reused positions' stand-in K/V and the mask over [reused, kept] (None: no reuse).
+
+    Built outside the timing; layers with the same sets share them (as the patch's plan does).
+    """
+    attn = decoder.layers[0].self_attn
+    kv_heads = attn.k_proj.out_features // attn.head_dim
+    out: list[StaleKeys | None] = []
+    made: dict[tuple[int, int], StaleKeys] = {}
+    for rows, gone in zip(kept, reused_pos, strict=True):
+        if rows is None or gone is None or not gone.numel():
+            out.append(None)
+            continue
+        key = (id(rows), id(gone))
+        if key not in made:
+            key_pos = torch.cat([gone, rows])
+            made[key] = StaleKeys(like.new_zeros(1, kv_heads, gone.numel(), attn.head_dim),
+                                  key_pos[None, :] <= rows[:, None] if causal else None)
+        out.append(made[key])
+    return out
+
+
+def plan_stale_keys(decoder: nn.Module, like: torch.Tensor, plan: Any, layers: int) -> list[StaleKeys | None]:
+    """``stale_keys`` for the rows and reused positions of a KV-reuse prefill plan."""
+    kept = [plan.kept.get(i) for i in range(layers)]
+    reused = {id(r): plan.vis_start + r for r in plan.reused.values()}  # one tensor per distinct set
+    return stale_keys(decoder, like, kept, [None if plan.reused.get(i) is None else reused[id(plan.reused[i])]
+                                            for i in range(layers)], plan.causal)
+
+
 def _oracle_layer(layer: nn.Module, x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, causal: bool,
-                  stale: torch.Tensor | None = None) -> torch.Tensor:
+                  stale: StaleKeys | None = None) -> torch.Tensor:
     attn = layer.self_attn
     b, n, _ = x.shape
     h = layer.input_layernorm(x)
@@ -160,38 +200,32 @@ def _oracle_layer(layer: nn.Module, x: torch.Tensor, cos: torch.Tensor, sin: tor
     k = attn.k_proj(h).view(b, n, -1, attn.head_dim).transpose(1, 2)
     v = attn.v_proj(h).view(b, n, -1, attn.head_dim).transpose(1, 2)
     q, k = compat.apply_rotary_pos_emb(q, k, cos, sin)
-    if stale is not None:  # the reused keys / values: attended, not computed (no mask: a lower bound)
-        k, v = torch.cat([stale, k], dim=2), torch.cat([stale, v], dim=2)
+    if stale is not None:  # the reused keys / values: attended, not computed
+        k, v = torch.cat([stale.block, k], dim=2), torch.cat([stale.block, v], dim=2)
     groups = q.shape[1] // k.shape[1]
     k, v = compat.repeat_kv(k, groups), compat.repeat_kv(v, groups)
-    out = F.scaled_dot_product_attention(q, k, v, is_causal=causal and n > 1 and stale is None)
+    if stale is None:
+        out = F.scaled_dot_product_attention(q, k, v, is_causal=causal and n > 1)
+    else:
+        out = F.scaled_dot_product_attention(q, k, v, attn_mask=stale.mask)
     x = x + attn.o_proj(out.transpose(1, 2).reshape(b, n, -1))
     return x + layer.mlp(layer.post_attention_layernorm(x))
 
 
-def stale_blocks(decoder: nn.Module, like: torch.Tensor, counts: list[int],
-                 keys: list[int]) -> list[torch.Tensor | None]:
-    """Per layer, a (1, kv heads, keys - rows, head dim) block standing for the reused K/V (None: none)."""
-    attn = decoder.layers[0].self_attn
-    kv_heads = attn.k_proj.out_features // attn.head_dim
-    return [None if k <= n else like.new_zeros(1, kv_heads, k - n, attn.head_dim)
-            for n, k in zip(counts, keys, strict=True)]
-
-
 def oracle_prefill(decoder: nn.Module, embeds: torch.Tensor, counts: list[int], causal: bool,
-                   stale: list[torch.Tensor | None] | None = None) -> list[int]:
+                   stale: list[StaleKeys | None] | None = None) -> list[int]:
     """The decoder's layers on ``counts[i]`` rows at layer ``i`` (see module docstring); rows it ran.
 
-    ``stale`` (from ``stale_blocks``): the variant whose attention also reads the reused
-    keys / values, as KV reuse must (one concatenation per layer, no mask).
+    ``stale`` (from ``stale_keys``): the variant whose attention also reads the reused keys /
+    values, through the patch's own mask, as KV reuse must (one concatenation per layer).
     """
     seq = embeds.shape[1]
     cos, sin = compat.rotary_cos_sin(decoder, embeds, torch.arange(seq, device=embeds.device)[None])
     stale = stale or [None] * len(counts)
     x, ran = embeds, []
-    for layer, n, block in zip(decoder.layers, counts, stale, strict=True):
+    for layer, n, extra in zip(decoder.layers, counts, stale, strict=True):
         x = x[:, :n]
-        x = _oracle_layer(layer, x, cos[:, :n], sin[:, :n], causal, block)
+        x = _oracle_layer(layer, x, cos[:, :n], sin[:, :n], causal, extra)
         ran.append(int(x.shape[1]))
     decoder.norm(x)
     return ran
@@ -274,14 +308,14 @@ class Runner:
         action = self.clock.seconds(t0, self.clock.mark())
         return {"action": action, "decode": sum(calls[1:]), "peak": self._peak_bytes(base)}
 
-    def _oracle_prefill(self, embeds: torch.Tensor, counts: list[int], keys: list[int]) -> dict[str, Any]:
-        """Both oracles (``keys``: keys each layer attends); they run on the layers' submodules only,
+    def _oracle_prefill(self, embeds: torch.Tensor, counts: list[int], plan: Any = None) -> dict[str, Any]:
+        """Both oracles (the second for a KV-reuse ``plan``); they run on the layers' submodules only,
         so a patch may stay applied (its forwards are not called)."""
         b = self.bench
         ran, seconds = self.clock.time(lambda: oracle_prefill(b.decoder, embeds, counts, b.causal))
         out = {"oracle": seconds, "oracle_keys": seconds, "rows_oracle": ran}
-        if keys != counts:
-            stale = stale_blocks(b.decoder, embeds, counts, keys)
+        if plan is not None and plan.reusing:
+            stale = plan_stale_keys(b.decoder, embeds, plan, len(counts))
             _, out["oracle_keys"] = self.clock.time(lambda: oracle_prefill(b.decoder, embeds, counts, b.causal, stale))
         return out
 
@@ -299,7 +333,7 @@ class Runner:
         if s.policy is None:
             out, m = self._timed_prefill(pv)
             m["rows_plan"] = [int(embeds.shape[1])] * layers
-            m.update(self._oracle_prefill(embeds, m["rows_plan"], m["rows_plan"]))
+            m.update(self._oracle_prefill(embeds, m["rows_plan"]))
             m["cache"] = storage_bytes(cache_tensors(compat.output_cache(out) if b.layout == "openvla" else None))
             m.update(self._timed_action(pv), rel_flops=1.0, store=0)
             m.update(self._oracle_decode(pv, out))
@@ -322,8 +356,7 @@ class Runner:
             capture.remove()
             plan = capture.plan
             m["rows_plan"] = plan.tokens_per_layer(layers)
-            keys = [plan.seq_len] * layers if plan.reusing else m["rows_plan"]  # reuse attends all positions
-            m.update(self._oracle_prefill(embeds, m["rows_plan"], keys))  # right after: paired in time
+            m.update(self._oracle_prefill(embeds, m["rows_plan"], plan))  # right after: paired in time
             m["rel_flops"] = handle.last_step.relative_flops
             m["store"] = storage_bytes(store_tensors(handle.state))
             m["store_layers"] = len(handle.state.kv)

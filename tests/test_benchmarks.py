@@ -96,10 +96,15 @@ def test_stale_key_oracle_attends_the_reused_positions(bench_modules):
     bench = build_bench("openvla", ModelSize(layers=3, hidden=64), steps=1)
     embeds = bench.embeds(bench.frames[0])
     seq = embeds.shape[1]
-    blocks = sm.stale_blocks(bench.decoder, embeds, [seq, 40, 7], [seq, seq, seq])
-    assert blocks[0] is None and blocks[1].shape == (1, 1, seq - 40, 64) and blocks[2].shape[2] == seq - 7
+    full, cut = torch.arange(seq), torch.cat([torch.arange(1), torch.arange(200, seq)])
+    stale = sm.stale_keys(bench.decoder, embeds, [full, cut, cut], [None, torch.arange(1, 200), None],
+                          causal=True)
+    assert stale[0] is None and stale[2] is None and stale[1].block.shape == (1, 1, 199, 64)
+    mask = stale[1].mask  # keys [reused 1..199, kept 0, 200..]: kept row 0 sees only itself
+    assert mask.shape == (cut.numel(), seq) and int(mask[0].sum()) == 1 and bool(mask[-1].all())
     with torch.no_grad():
-        assert sm.oracle_prefill(bench.decoder, embeds, [seq, 40, 7], True, blocks) == [seq, 40, 7]
+        assert sm.oracle_prefill(bench.decoder, embeds, [seq, cut.numel(), cut.numel()], True, stale) == [
+            seq, cut.numel(), cut.numel()]
 
 
 def test_full_size_code_path_runs_tiny_on_cpu(bench_modules, capsys):
