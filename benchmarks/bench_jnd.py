@@ -1,0 +1,151 @@
+"""What Action-JND buys: every ranker side by side on a trained, vision-dependent policy (open loop).
+
+Replays the demonstrations the policy never saw in training (its provenance's held-out split) at
+its query stride and compares each patched run with the unpatched policy on the same observations
+(see ``fidelity.py`` for the metrics). Rows: the trained estimator(s) (``jnd``), the same
+architecture untrained (``jnd (untrained)``, seed 0), ``random`` (per-pair mean over 3 seeds) and
+the proxy rankers ``vla_cache``, ``fastv``, ``sparsevlm``, ``divprune``, ``vla_pruner``. Then a
+paired comparison of ``jnd`` against the best proxy of each setting on the same pairs (bootstrap
+95 % interval of the mean gain, wins / losses, two-sided sign test). Results are written to
+``--out`` after every row, and a rerun with the same ``--out`` skips the rows already there.
+
+    python benchmarks/bench_jnd.py --policy checkpoints/bc-oft-object0 \
+        --estimator checkpoints/bc-oft-object0/jnd-estimator.safetensors \
+        --demos data/demos/pick_up_the_alphabet_soup_and_place_it_in_the_basket_demo.hdf5 --out out/jnd-oft.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+from fidelity import (
+    METRICS,
+    Result,
+    Setting,
+    best_proxy,
+    fidelity_table,
+    heldout_demos,
+    load,
+    paired,
+    paired_table,
+    query_episodes,
+    run,
+    save,
+    vanilla_responses,
+)
+from jnd_patch.estimators.train import load_target
+from tqdm import tqdm
+
+import jnd_patch
+from jnd_patch.adapters import load_policy
+
+PROXIES = ("random", "vla_cache", "fastv", "sparsevlm", "divprune", "vla_pruner")
+RANDOM_SEEDS = (0, 1, 2)
+UNTRAINED = "jnd (untrained)"
+
+
+def parse_setting(text: str) -> Setting:
+    """``policy:ratio[:key=value,...]``, e.g. ``budgeted:0.875:compress_views=0``."""
+    parts = text.split(":")
+    options = []
+    for kv in parts[2].split(",") if len(parts) > 2 else ():
+        k, v = kv.split("=")
+        options.append((k, tuple(int(x) for x in v.split("+")) if k == "compress_views" else float(v)))
+    return Setting(parts[0], float(parts[1]), tuple(options))
+
+
+def default_settings(views: int) -> list[Setting]:
+    base = [Setting("strict_guarded", r) for r in (0.3, 0.6, 0.8)]
+    base += [Setting("budgeted", r) for r in (0.5, 0.75, 0.875)]
+    if views == 2:  # OFT: also compress the primary view only
+        base += [Setting(s.policy, s.ratio, (("compress_views", (0,)),)) for s in base]
+    return base
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--policy", required=True, help="a trained policy directory (checkpoints/bc-...)")
+    p.add_argument("--estimator", nargs="+", required=True, help="trained estimator file(s); several: one row each")
+    p.add_argument("--demos", required=True, help="the LIBERO HDF5 demonstration file the policy was trained on")
+    p.add_argument("--demo-ids", type=int, nargs="+", help="demos to replay (default: the policy's held-out split)")
+    p.add_argument("--max-queries", type=int, default=None, help="queries per episode (default: all)")
+    p.add_argument("--settings", nargs="+", help="policy:ratio[:compress_views=0] (default: the issue's grid)")
+    p.add_argument("--rankers", nargs="+", default=["jnd", UNTRAINED, *PROXIES])
+    p.add_argument("--out", required=True, help="results JSON (resumed when it exists)")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+
+    target = load_target(args.policy)
+    stride = load_policy(args.policy).chunk
+    demo_ids = args.demo_ids or heldout_demos(args.policy)
+    episodes = query_episodes(args.demos, demo_ids, target.views, stride, args.max_queries)
+    pairs = sum(len(e) - 1 for e in episodes)
+    estimators = {}
+    for path in args.estimator:
+        est = jnd_patch.load_estimator(path).eval()
+        estimators["jnd" if len(args.estimator) == 1 else f"jnd[{Path(path).stem}]"] = est
+    torch.manual_seed(0)
+    estimators[UNTRAINED] = jnd_patch.JNDEstimator(next(iter(estimators.values())).config).eval()
+    settings = [parse_setting(s) for s in args.settings] if args.settings else default_settings(target.views)
+    rankers = [r for r in args.rankers if r != "jnd"] + ([] if "jnd" not in args.rankers else
+                                                           [k for k in estimators if k != UNTRAINED])
+    meta = {"policy": args.policy, "estimators": args.estimator, "demos": Path(args.demos).name,
+            "demo_ids": demo_ids, "stride": stride, "pairs": pairs}
+    done: list[Result] = load(args.out)[1] if Path(args.out).exists() else []
+    have = {(r.setting.label, r.ranker) for r in done}
+    print(f"{args.policy}: {len(episodes)} held-out demos {demo_ids}, query stride {stride}, {pairs} scored pairs")
+
+    t0 = time.perf_counter()
+    todo = [(s, r) for s in settings for r in rankers if (s.label, r) not in have
+            and (s.policy != "jnd_threshold" or r in estimators)]  # the threshold is the estimator's test
+    vanilla = vanilla_responses(target, episodes) if todo else []
+    bar = tqdm(total=sum(pairs * (len(RANDOM_SEEDS) if r == "random" else 1) for _, r in todo), unit="pair")
+    for setting, ranker in todo:
+        est = estimators.get(ranker)
+        name = "jnd" if est is not None else ranker
+        seeds = RANDOM_SEEDS if ranker == "random" else (0,)
+        res = run(target, episodes, vanilla, setting, name, est, seeds, progress=bar)
+        res.ranker = ranker
+        done.append(res)
+        save(done, args.out, meta)
+    bar.close()
+    print(f"evaluation: {time.perf_counter() - t0:.0f} s for {len(todo)} rows (the rest read from {args.out})\n")
+
+    order = {r: i for i, r in enumerate(rankers)}
+    rows = sorted((r for r in done if r.setting in settings and r.ranker in order),
+                  key=lambda r: (settings.index(r.setting), order[r.ranker]))
+    metrics = [m for m in METRICS if m in rows[0].metrics]
+    print(f"deviation from the unpatched policy on held-out pairs (mean ± sd over pairs; "
+          f"compressed = achieved ratio):\n\n{fidelity_table(rows, metrics)}\n")
+    jnd_rows = [k for k in estimators if k != UNTRAINED]
+    comparisons = []
+    for setting in settings:
+        here = [r for r in rows if r.setting == setting]
+        for label in jnd_rows:
+            mine = next((r for r in here if r.ranker == label), None)
+            if mine is None:
+                continue
+            for metric in metrics:
+                proxies = [r for r in here if r.ranker in PROXIES]
+                if proxies:
+                    comparisons.append((setting.label, paired(mine, best_proxy(proxies, metric, ()), metric)))
+    if len(jnd_rows) > 1:  # a sweep: one line per estimator, its mean first metric per setting
+        metric = metrics[0] if metrics[0] != "agree" else "KL"
+        lines = ["| estimator | " + " | ".join(s.label for s in settings) + " | mean |",
+                 "|" + "---|" * (len(settings) + 2)]
+        for label in jnd_rows:
+            vals = [next((r.mean(metric) for r in rows if r.setting == s and r.ranker == label), float("nan"))
+                    for s in settings]
+            lines.append(f"| {label} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {sum(vals) / len(vals):.4f} |")
+        print(f"sweep: mean {METRICS[metric][0]} per setting ({'higher' if METRICS[metric][1] else 'lower'} "
+              f"is better)\n\n" + "\n".join(lines) + "\n")
+    if comparisons:
+        print("paired: jnd against the best proxy ranker of each setting and metric (gain > 0 favours jnd):\n")
+        print(paired_table(comparisons))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,260 @@
+"""Open-loop action fidelity of a patched policy on held-out demonstration episodes.
+
+Shared by ``bench_jnd.py`` (every ranker at fixed ratios) and ``bench_pareto.py`` (the
+``jnd_threshold`` policy against fixed ratios). An episode is replayed query by query at the
+policy's own query stride (OFT: every 8th frame, one chunk apart; OpenVLA: every frame), with
+``handle.reset()`` at its start, so stale K/V always come from the patched run's previous query as
+in closed loop; the first query of an episode has no previous step and is not scored. Each scored
+query (a *pair*: previous and current frame) compares the patched response with the unpatched
+one on the same observation:
+
+- OpenVLA layout: agreement of the 7 greedy action tokens, KL(P_vanilla || P_patched) over the
+  256 action bins at the 7 positions of the patched model's own greedy decode;
+- OFT layout: L1 between the (8, 7) normalised action chunks (summed over the 7 dimensions,
+  mean over the 8 steps), and agreement of the gripper command (open / close at 0.5) over the chunk.
+
+Paired statistics compare two rankers on the same pairs: a two-sided sign test and a bootstrap
+95 % interval of the mean difference.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import statistics
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from jnd_patch.estimators.data import ObservationSample, read_libero_hdf5
+from jnd_patch.estimators.objective import discrete_action_kl
+
+import jnd_patch
+
+# metric -> (label, higher is better)
+METRICS = {"agree": ("token agreement", True), "KL": ("KL (bins)", False), "L1": ("chunk L1", False),
+           "grip": ("gripper agreement", True)}
+GRIPPER_OPEN = 0.5  # the BC policies regress the gripper as (1 - g) / 2 in [0, 1]
+
+
+@dataclass(frozen=True)
+class Setting:
+    """One compression setting: a policy, its ratio, and its options (``compress_views``, ``margin``)."""
+
+    policy: str
+    ratio: float
+    options: tuple[tuple[str, object], ...] = ()
+
+    @property
+    def label(self) -> str:
+        extra = " ".join(f"{k}={v}" for k, v in self.options)
+        return f"{self.policy} {self.ratio:g}" + (f" {extra}" if extra else "")
+
+    def kwargs(self) -> dict:
+        return dict(self.options)
+
+
+@dataclass
+class Result:
+    """Per-pair metrics of one (setting, ranker) run; ``seeds`` > 1 rows hold per-pair seed means."""
+
+    setting: Setting
+    ranker: str
+    metrics: dict[str, list[float]] = field(default_factory=dict)
+    flops: list[float] = field(default_factory=list)
+    achieved: list[float] = field(default_factory=list)
+    seeds: int = 1
+
+    def mean(self, key: str) -> float:
+        return statistics.mean(self.metrics[key])
+
+    def sd(self, key: str) -> float:
+        return statistics.pstdev(self.metrics[key])
+
+    def to_dict(self) -> dict:
+        return {"setting": self.setting.label, "policy": self.setting.policy, "ratio": self.setting.ratio,
+                "options": dict(self.setting.options), "ranker": self.ranker, "seeds": self.seeds,
+                "metrics": self.metrics, "flops": self.flops, "achieved": self.achieved}
+
+
+# ---- data ---------------------------------------------------------------------------------------
+def heldout_demos(policy_dir: str | Path) -> list[int]:
+    """The demonstrations the policy's own training held out (from its provenance)."""
+    cfg = json.loads((Path(policy_dir) / "config.json").read_text())
+    held = cfg.get("provenance", {}).get("data", {}).get("heldout_episodes")
+    if not held:
+        raise SystemExit(f"{policy_dir}/config.json has no provenance.heldout_episodes; pass --demos-ids")
+    return [int(i) for i in held]
+
+
+def query_episodes(hdf5: str | Path, demos: Sequence[int], views: int, stride: int,
+                   max_queries: int | None) -> list[list[ObservationSample]]:
+    """Held-out episodes as the policy queries them: every ``stride``-th frame, at most ``max_queries``."""
+    eps: dict[int, list[ObservationSample]] = {}
+    for s in read_libero_hdf5(hdf5, views=views, every=stride, demos=demos):
+        ep = eps.setdefault(s.episode, [])
+        if max_queries is None or len(ep) < max_queries:
+            ep.append(s)
+    return [eps[k] for k in sorted(eps)]
+
+
+# ---- responses ----------------------------------------------------------------------------------
+def respond(target, sample: ObservationSample):
+    """The model's action response: (tokens, logits) for the OpenVLA layout, the chunk for OFT."""
+    x = target.inputs(sample)
+    with torch.no_grad():
+        if x.proprio is not None:
+            return target.model.action_chunk(x.input_ids, x.pixel_values, x.proprio)
+        return target.model.predict_action_tokens(x.input_ids, x.pixel_values)
+
+
+def deviation(ref, got) -> dict[str, float]:
+    if isinstance(ref, torch.Tensor):
+        grip = ((ref[..., 6] > GRIPPER_OPEN) == (got[..., 6] > GRIPPER_OPEN)).float().mean()
+        return {"L1": float((ref - got).abs().sum(-1).mean()), "grip": float(grip)}
+    return {"agree": float((ref[0] == got[0]).float().mean()), "KL": float(discrete_action_kl(ref[1], got[1]))}
+
+
+def vanilla_responses(target, episodes: list[list[ObservationSample]]) -> list[list]:
+    return [[respond(target, s) for s in e] for e in episodes]
+
+
+def view_estimator(estimator, views: Sequence[int] | None):
+    """The per-view estimators of ``views`` as one estimator (``apply`` with ``compress_views`` wants
+    an estimator of exactly the compressed views; a multi-view estimator holds one per view)."""
+    if estimator is None or views is None or len(views) == estimator.config.views:
+        return estimator
+    cfg = dataclasses.replace(estimator.config, views=len(views))
+    out = jnd_patch.JNDEstimator(cfg)
+    for i, v in enumerate(views):
+        out.views[i].load_state_dict(estimator.views[v].state_dict())
+    return out.eval()
+
+
+def constant_estimator(config) -> jnd_patch.JNDEstimator:
+    """A control: the same tolerance ``||G(f)|| = bound * sqrt(dim) / 2`` for every token, so a
+    JND test on it is a test of the feature change alone."""
+    est = jnd_patch.JNDEstimator(config)
+    with torch.no_grad():
+        for view in est.views:
+            view.head.weight.zero_()
+            view.head.bias.fill_(math.atanh(0.5))
+    return est.eval()
+
+
+def run(target, episodes, vanilla, setting: Setting, ranker: str, estimator, seeds: Sequence[int] = (0,),
+        progress=None) -> Result:
+    """Replay the episodes under one setting; metrics per scored pair (mean over ``seeds``)."""
+    per_seed: list[dict[str, list[float]]] = []
+    res = Result(setting, ranker, seeds=len(seeds))
+    for seed in seeds:
+        m: dict[str, list[float]] = {}
+        est = view_estimator(estimator, setting.kwargs().get("compress_views"))
+        with jnd_patch.apply(target.model, est, policy=setting.policy, ratio=setting.ratio, seed=seed,
+                             ranker=ranker, **setting.kwargs()) as handle:
+            for e, refs in zip(episodes, vanilla, strict=True):
+                handle.reset()
+                for t, (s, ref) in enumerate(zip(e, refs, strict=True)):
+                    got = respond(target, s)
+                    if t == 0:
+                        continue
+                    for k, v in deviation(ref, got).items():
+                        m.setdefault(k, []).append(v)
+                    rep = handle.last_step
+                    if seed == seeds[0]:
+                        res.flops.append(rep.relative_flops)
+                        res.achieved.append(rep.achieved_ratio)
+                    if progress is not None:
+                        progress.update(1)
+        per_seed.append(m)
+    res.metrics = {k: [statistics.mean(vals) for vals in zip(*(m[k] for m in per_seed), strict=True)]
+                   for k in per_seed[0]}
+    return res
+
+
+# ---- paired statistics --------------------------------------------------------------------------
+def sign_test(diff: np.ndarray) -> float:
+    """Two-sided exact sign test p-value of the non-zero differences (ties dropped)."""
+    pos, neg = int((diff > 0).sum()), int((diff < 0).sum())
+    n = pos + neg
+    if n == 0:
+        return 1.0
+    k = min(pos, neg)
+    tail = sum(math.comb(n, i) for i in range(k + 1)) / 2**n
+    return min(1.0, 2 * tail)
+
+
+def bootstrap_interval(diff: np.ndarray, samples: int = 10000, seed: int = 0) -> tuple[float, float]:
+    """95 % percentile bootstrap interval of the mean of ``diff`` (pairs resampled)."""
+    rng = np.random.default_rng(seed)
+    means = diff[rng.integers(0, len(diff), (samples, len(diff)))].mean(1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+@dataclass
+class Paired:
+    metric: str
+    a: str
+    b: str
+    mean_diff: float  # mean of (a - b), oriented so > 0 means a is better
+    interval: tuple[float, float]
+    wins: int
+    losses: int
+    p: float
+
+
+def paired(a: Result, b: Result, metric: str) -> Paired:
+    """``a`` against ``b`` on the same pairs; differences oriented so that positive favours ``a``."""
+    sign = 1.0 if METRICS[metric][1] else -1.0
+    diff = sign * (np.asarray(a.metrics[metric]) - np.asarray(b.metrics[metric]))
+    return Paired(metric, a.ranker, b.ranker, float(diff.mean()), bootstrap_interval(diff), int((diff > 0).sum()),
+                  int((diff < 0).sum()), sign_test(diff))
+
+
+def best_proxy(results: Sequence[Result], metric: str, exclude: Sequence[str]) -> Result:
+    """The proxy ranker with the best mean ``metric`` among ``results``."""
+    better = max if METRICS[metric][1] else min
+    pool = [r for r in results if r.ranker not in exclude]
+    return better(pool, key=lambda r: r.mean(metric))
+
+
+# ---- tables -------------------------------------------------------------------------------------
+def fidelity_table(results: Sequence[Result], metrics: Sequence[str]) -> str:
+    head = ("| setting | ranker | pairs | compressed | rel. FLOPs | "
+            + " | ".join(METRICS[m][0] for m in metrics) + " |")
+    lines = [head, "|" + "---|" * (5 + len(metrics))]
+    for r in results:
+        vals = " | ".join(f"{r.mean(m):.4f} ± {r.sd(m):.4f}" for m in metrics)
+        comp = (f"{statistics.mean(r.achieved):.3f} ± {statistics.pstdev(r.achieved):.3f}"
+                if r.setting.policy == "jnd_threshold" else f"{statistics.mean(r.achieved):.3f}")
+        seeds = f" ({r.seeds} seeds)" if r.seeds > 1 else ""
+        lines.append(f"| {r.setting.label} | {r.ranker}{seeds} | {len(r.flops)} | {comp} | "
+                     f"{statistics.mean(r.flops):.3f} | {vals} |")
+    return "\n".join(lines)
+
+
+def paired_table(rows: Sequence[tuple[str, Paired]]) -> str:
+    lines = ["| setting | metric | row | against | mean gain (95 % CI) | wins / losses | sign test p |",
+             "|---|---|---|---|---|---|---|"]
+    for label, p in rows:
+        lines.append(f"| {label} | {METRICS[p.metric][0]} | {p.a} | {p.b} | {p.mean_diff:+.4f} "
+                     f"({p.interval[0]:+.4f}, {p.interval[1]:+.4f}) | {p.wins} / {p.losses} | {p.p:.3g} |")
+    return "\n".join(lines)
+
+
+def save(results: Sequence[Result], path: str | Path, meta: dict) -> None:
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps({"meta": meta, "results": [r.to_dict() for r in results]}))
+
+
+def load(path: str | Path) -> tuple[dict, list[Result]]:
+    data = json.loads(Path(path).read_text())
+    out = []
+    for r in data["results"]:
+        setting = Setting(r["policy"], r["ratio"], tuple(sorted((k, tuple(v) if isinstance(v, list) else v)
+                                                                for k, v in r["options"].items())))
+        out.append(Result(setting, r["ranker"], r["metrics"], r["flops"], r["achieved"], r["seeds"]))
+    return data["meta"], out
