@@ -1,12 +1,12 @@
 """Train an Action-JND estimator for a tiny model on CPU, then measure how well it ranks tokens.
 
 1. Episodes: by default real LIBERO frames, collected here by rolling out the (vanilla) tiny
-   policy with ``jnd_patch.estimators.collect`` (``--suite``, tasks 0..``--tasks``-1,
+   policy with ``jnd_patch.training.collect`` (``--suite``, tasks 0..``--tasks``-1,
    ``--trials`` initial states each, ``--max-steps`` queries per episode); ``--source
    synthetic`` (also the fallback when the simulator is not installed): moving-object episodes
    of ``jnd_patch.tiny.moving_object_frames``; ``--data DIR``: shards collected before. The last
    ``--eval-episodes`` episodes are held out (other tasks / initial states than training).
-2. Training: ``jnd_patch.estimators.train.train`` on the training episodes (paper objective,
+2. Training: ``jnd_patch.training.train.train`` on the training episodes (paper objective,
    lambda_act = 1, lambda_mag = 0.01 for OpenVLA; 3e-4 / 5e-4 per view for OFT).
 3. Evaluation on held-out consecutive frame pairs (``handle.reset()`` per episode, then every
    frame in order; the first frame of an episode has no previous step and is not scored):
@@ -34,13 +34,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fidelity import deviation, respond
 
 import jnd_patch
-from jnd_patch.estimators.collect import collect
-from jnd_patch.estimators.data import ObservationSample, ShardDataset, ShardWriter, episodes
-from jnd_patch.estimators.objective import ActionResponse, Objective, discrete_action_kl
-from jnd_patch.estimators.train import TrainConfig, load_target, train
-from jnd_patch.tiny import frames_to_images, moving_object_frames
+from jnd_patch.openvla import frames_to_images
+from jnd_patch.tiny import moving_object_frames
+from jnd_patch.training.collect import collect
+from jnd_patch.training.data import ObservationSample, ShardDataset, ShardWriter, episodes
+from jnd_patch.training.objective import ActionResponse, Objective
+from jnd_patch.training.train import TrainConfig, load_target, train
 
 SETTINGS = (("strict_guarded", 0.6), ("strict_guarded", 0.8), ("budgeted", 0.75), ("budgeted", 0.875))
 RANKERS = ("jnd", "jnd-untrained", "random", "vla_cache")
@@ -94,21 +96,6 @@ def write(eps: list[list[ObservationSample]], out: Path, description: dict) -> P
             for s in e:
                 w.add(s.frames, s.instruction, s.proprio, episode=s.episode, step=s.step)
     return out
-
-
-def respond(target, sample: ObservationSample):
-    """The model's action response: (tokens, logits) for OpenVLA-shaped, the chunk for OFT-shaped."""
-    x = target.inputs(sample)
-    with torch.no_grad():
-        if x.proprio is not None:
-            return target.model.action_chunk(x.input_ids, x.pixel_values, x.proprio)
-        return target.model.predict_action_tokens(x.input_ids, x.pixel_values)
-
-
-def deviation(ref, got) -> dict[str, float]:
-    if isinstance(ref, torch.Tensor):
-        return {"L1": float((ref - got).abs().sum(-1).mean())}
-    return {"agree": float((ref[0] == got[0]).float().mean()), "KL": float(discrete_action_kl(ref[1], got[1]))}
 
 
 def evaluate(target, held_out, estimators, settings, rankers) -> list[dict]:

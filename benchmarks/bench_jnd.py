@@ -25,22 +25,20 @@ from fidelity import (
     METRICS,
     Result,
     Setting,
+    add_episode_arguments,
     best_proxy,
     fidelity_table,
-    heldout_demos,
     load,
+    load_episodes,
     paired,
     paired_table,
-    query_episodes,
     run,
     save,
     vanilla_responses,
 )
-from jnd_patch.estimators.train import load_target
 from tqdm import tqdm
 
 import jnd_patch
-from jnd_patch.adapters import load_policy
 
 PROXIES = ("random", "vla_cache", "fastv", "sparsevlm", "divprune", "vla_pruner")
 RANDOM_SEEDS = (0, 1, 2)
@@ -65,24 +63,18 @@ def default_settings(views: int) -> list[Setting]:
     return base
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> list[Result]:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--policy", required=True, help="a trained policy directory (checkpoints/bc-...)")
+    add_episode_arguments(p)
     p.add_argument("--estimator", nargs="+", required=True, help="trained estimator file(s); several: one row each")
-    p.add_argument("--demos", required=True, help="the LIBERO HDF5 demonstration file the policy was trained on")
-    p.add_argument("--demo-ids", type=int, nargs="+", help="demos to replay (default: the policy's held-out split)")
-    p.add_argument("--max-queries", type=int, default=None, help="queries per episode (default: all)")
     p.add_argument("--settings", nargs="+", help="policy:ratio[:compress_views=0] (default: the issue's grid)")
     p.add_argument("--rankers", nargs="+", default=["jnd", UNTRAINED, *PROXIES])
     p.add_argument("--out", required=True, help="results JSON (resumed when it exists)")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     torch.set_num_threads(1)
 
-    target = load_target(args.policy)
-    stride = load_policy(args.policy).chunk
-    demo_ids = args.demo_ids or heldout_demos(args.policy)
-    episodes = query_episodes(args.demos, demo_ids, target.views, stride, args.max_queries)
-    pairs = sum(len(e) - 1 for e in episodes)
+    data = load_episodes(args)
+    target, episodes, pairs = data.target, data.episodes, data.pairs
     estimators = {}
     for path in args.estimator:
         est = jnd_patch.load_estimator(path).eval()
@@ -92,11 +84,9 @@ def main() -> None:
     settings = [parse_setting(s) for s in args.settings] if args.settings else default_settings(target.views)
     rankers = [r for r in args.rankers if r != "jnd"] + ([] if "jnd" not in args.rankers else
                                                            [k for k in estimators if k != UNTRAINED])
-    meta = {"policy": args.policy, "estimators": args.estimator, "demos": Path(args.demos).name,
-            "demo_ids": demo_ids, "stride": stride, "pairs": pairs}
+    meta = data.meta(args.policy, estimators=args.estimator, demos=Path(args.demos).name)
     done: list[Result] = load(args.out)[1] if Path(args.out).exists() else []
     have = {(r.setting.label, r.ranker) for r in done}
-    print(f"{args.policy}: {len(episodes)} held-out demos {demo_ids}, query stride {stride}, {pairs} scored pairs")
 
     t0 = time.perf_counter()
     todo = [(s, r) for s in settings for r in rankers if (s.label, r) not in have
@@ -145,6 +135,7 @@ def main() -> None:
     if comparisons:
         print("paired: jnd against the best proxy ranker of each setting and metric (gain > 0 favours jnd):\n")
         print(paired_table(comparisons))
+    return rows
 
 
 if __name__ == "__main__":

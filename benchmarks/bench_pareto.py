@@ -32,22 +32,20 @@ from fidelity import (
     METRICS,
     Result,
     Setting,
+    add_episode_arguments,
     constant_estimator,
     fidelity_table,
-    heldout_demos,
     load,
+    load_episodes,
     paired,
     paired_table,
-    query_episodes,
     run,
     save,
     vanilla_responses,
 )
-from jnd_patch.estimators.train import load_target
 from tqdm import tqdm
 
 import jnd_patch
-from jnd_patch.adapters import load_policy
 
 RANKERS = ("jnd", "random", "vla_cache", "fastv", "sparsevlm", "divprune", "vla_pruner")
 RATIOS = (0.3, 0.6, 0.8)
@@ -112,29 +110,22 @@ def plot(rows: list[Result], metrics: list[str], path: Path, title: str) -> None
     sheet.save(path)
 
 
-def main() -> None:
+def main(argv: list[str] | None = None) -> list[Result]:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--policy", required=True)
+    add_episode_arguments(p)
     p.add_argument("--estimator", required=True, help="the trained estimator (jnd_threshold and the jnd rows)")
-    p.add_argument("--demos", required=True, help="the LIBERO HDF5 demonstration file the policy was trained on")
-    p.add_argument("--demo-ids", type=int, nargs="+", help="demos to replay (default: the policy's held-out split)")
-    p.add_argument("--max-queries", type=int, default=None)
     p.add_argument("--margins", type=float, nargs="+", default=list(MARGINS))
     p.add_argument("--rankers", nargs="+", default=list(RANKERS), help="fixed-ratio strict_guarded rows")
     p.add_argument("--from", dest="source", help="bench_jnd.py results JSON of the same policy and demos")
     p.add_argument("--out", required=True, help="results JSON (resumed when it exists)")
     p.add_argument("--plot", help="PNG to write")
-    args = p.parse_args()
+    args = p.parse_args(argv)
     torch.set_num_threads(1)
 
-    target = load_target(args.policy)
-    stride = load_policy(args.policy).chunk
-    demo_ids = args.demo_ids or heldout_demos(args.policy)
-    episodes = query_episodes(args.demos, demo_ids, target.views, stride, args.max_queries)
-    pairs = sum(len(e) - 1 for e in episodes)
+    data = load_episodes(args)
+    target, episodes, pairs, demo_ids, stride = data.target, data.episodes, data.pairs, data.demo_ids, data.stride
     est = jnd_patch.load_estimator(args.estimator).eval()
-    meta = {"policy": args.policy, "estimator": args.estimator, "demos": Path(args.demos).name, "demo_ids": demo_ids,
-            "stride": stride, "pairs": pairs}
+    meta = data.meta(args.policy, estimator=args.estimator, demos=Path(args.demos).name)
     fixed = [(Setting("strict_guarded", r), k) for r in RATIOS for k in args.rankers]
     thresholds = [(Setting("jnd_threshold", 1.0, (("margin", m),)), k) for k in ("jnd", CONSTANT)
                   for m in args.margins]
@@ -149,8 +140,7 @@ def main() -> None:
         done += [r for r in src if (r.setting, r.ranker) in set(fixed)]
     have = {(r.setting, r.ranker) for r in done}
     todo = [sr for sr in fixed + thresholds if sr not in have]
-    print(f"{args.policy}: {len(episodes)} held-out demos {demo_ids}, query stride {stride}, {pairs} scored pairs; "
-          f"{len(todo)} rows to run")
+    print(f"{len(todo)} rows to run")
     t0 = time.perf_counter()
     vanilla = vanilla_responses(target, episodes) if todo else []
     bar = tqdm(total=sum(pairs * (len(RANDOM_SEEDS) if k == "random" else 1) for _, k in todo), unit="pair")
@@ -202,6 +192,7 @@ def main() -> None:
     if args.plot:
         plot(rows, metrics, Path(args.plot), Path(args.policy).name)
         print(f"\nplot: {args.plot}")
+    return rows
 
 
 if __name__ == "__main__":

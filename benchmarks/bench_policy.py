@@ -28,10 +28,17 @@ import torch
 import torch.nn.functional as F
 
 from jnd_patch.adapters import load_policy, toy_prompt_ids
+from jnd_patch.openvla import (
+    ACTION_DIM,
+    ACTION_TOKEN_END,
+    ACTION_TOKEN_START,
+    EMPTY_TOKEN,
+    frames_to_pixel_values,
+    images_to_frames,
+)
 from jnd_patch.policies.data import build_cache, center_cropped
-from jnd_patch.tiny import ACTION_DIM, EMPTY_TOKEN, frames_to_pixel_values, images_to_frames
 
-BINS = slice(31744, 32000)  # OpenVLA's action-token ids
+BINS = slice(ACTION_TOKEN_START, ACTION_TOKEN_END)  # OpenVLA's action-token ids
 
 
 @contextmanager

@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from jnd_patch.estimators.data import ObservationSample, read_libero_hdf5
-from jnd_patch.estimators.objective import discrete_action_kl
 
 import jnd_patch
+from jnd_patch.training.data import ObservationSample, read_libero_hdf5
+from jnd_patch.training.objective import discrete_action_kl
 
 # metric -> (label, higher is better)
 METRICS = {"agree": ("token agreement", True), "KL": ("KL (bins)", False), "L1": ("chunk L1", False),
@@ -99,6 +99,44 @@ def query_episodes(hdf5: str | Path, demos: Sequence[int], views: int, stride: i
         if max_queries is None or len(ep) < max_queries:
             ep.append(s)
     return [eps[k] for k in sorted(eps)]
+
+
+def add_episode_arguments(p) -> None:
+    """The flags that pick the policy and its held-out episodes (shared by the fidelity benchmarks)."""
+    p.add_argument("--policy", required=True, help="a trained policy directory (checkpoints/bc-...)")
+    p.add_argument("--demos", required=True, help="the LIBERO HDF5 demonstration file the policy was trained on")
+    p.add_argument("--demo-ids", type=int, nargs="+", help="demos to replay (default: the policy's held-out split)")
+    p.add_argument("--max-queries", type=int, default=None, help="queries per episode (default: all)")
+
+
+@dataclass
+class Episodes:
+    """The policy (as a training target), its query stride and the held-out episodes it is replayed on."""
+
+    target: object
+    stride: int
+    demo_ids: list[int]
+    episodes: list[list[ObservationSample]]
+
+    @property
+    def pairs(self) -> int:
+        return sum(len(e) - 1 for e in self.episodes)
+
+    def meta(self, policy: str, **extra) -> dict:
+        return {"policy": policy, "demo_ids": self.demo_ids, "stride": self.stride, "pairs": self.pairs, **extra}
+
+
+def load_episodes(args) -> Episodes:
+    from jnd_patch.adapters import load_policy
+    from jnd_patch.training.train import load_target
+
+    target = load_target(args.policy)
+    stride = load_policy(args.policy).chunk
+    demo_ids = args.demo_ids or heldout_demos(args.policy)
+    eps = query_episodes(args.demos, demo_ids, target.views, stride, args.max_queries)
+    print(f"{args.policy}: {len(eps)} held-out demos {demo_ids}, query stride {stride}, "
+          f"{sum(len(e) - 1 for e in eps)} scored pairs")
+    return Episodes(target, stride, demo_ids, eps)
 
 
 # ---- responses ----------------------------------------------------------------------------------

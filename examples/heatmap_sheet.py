@@ -31,9 +31,10 @@ import jnd_patch
 from jnd_patch import viz
 from jnd_patch.adapters import load_policy
 from jnd_patch.errors import JNDPatchError
-from jnd_patch.estimators.data import read_libero_hdf5
 from jnd_patch.layout import resolve_model
-from jnd_patch.tiny import PROPRIO_DIM, frames_to_images, images_to_frames, moving_object_frames
+from jnd_patch.openvla import PROPRIO_DIM, frames_to_images, images_to_frames
+from jnd_patch.tiny import moving_object_frames
+from jnd_patch.training.data import read_libero_hdf5
 
 DEFAULT_INSTRUCTION = "put the red block in the basket"
 

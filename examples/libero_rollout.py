@@ -31,76 +31,23 @@ plain frames (with the JND heatmap when --estimator is given).
 from __future__ import annotations
 
 import argparse
-import ast
 import sys
-from pathlib import Path
 
+from jnd_patch.cli import add_arguments, from_args
 from jnd_patch.errors import JNDPatchError
-from jnd_patch.libero import protocol
-from jnd_patch.libero.records import parse_shard
-from jnd_patch.libero.run import RolloutConfig, merge_results, run_rollouts
+from jnd_patch.libero.run import RolloutConfig, merge_results, parse_options, run_rollouts  # noqa: F401
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    """The flags of :class:`RolloutConfig` (declared on its fields) plus ``--merge``."""
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--model", default="tiny",
-                    help="tiny | tiny-oft | hub id | local path; '{suite}' expands to e.g. libero-spatial")
-    ap.add_argument("--suite", nargs="+", default=["libero_spatial"], help=f"one or more of {sorted(protocol.SUITES)}")
-    ap.add_argument("--task-ids", nargs="+", type=int, default=None, help="task indices (default: all)")
-    ap.add_argument("--trials", type=int, default=protocol.TRIALS_PER_TASK, help="trials per task (initial states)")
-    ap.add_argument("--policy", nargs="+", default=["strict_guarded"],
-                    help="none (vanilla) | soft | strict_guarded | jnd_threshold (--ratio is its cap; "
-                    "--option margin=ALPHA) | budgeted; several to compare")
-    ap.add_argument("--ratio", "--ratios", dest="ratios", nargs="+", type=float, default=[0.6],
-                    help="reuse / prune ratio(s); one row per ratio and ranker")
-    ap.add_argument("--ranker", nargs="+", default=["jnd"],
-                    help="jnd (needs --estimator) | random | vla_cache | ... ; several to sweep")
-    ap.add_argument("--estimator", default=None, help="estimator .safetensors; '{suite}' expands as in --model")
-    ap.add_argument("--seed", type=int, default=protocol.EVAL_SEED)
-    ap.add_argument("--device", default="auto", help="auto | cpu | cuda | cuda:N")
-    ap.add_argument("--dtype", default="auto", help="auto (real checkpoints: bfloat16 on GPU, float32 on CPU; "
-                    "the tiny models stay float32 on GPU too) | float32 | bfloat16")
-    ap.add_argument("--max-steps", type=int, default=None, help="cut episodes at this many policy steps")
-    ap.add_argument("--out", type=Path, default=Path("out/libero"), help="directory for records and tables")
-    ap.add_argument("--shard", default=None, help="i/n: run every n-th (task, trial) pair from i "
-                    "(default under accelerate launch: its rank and world size)")
+    add_arguments(ap, RolloutConfig)
     ap.add_argument("--merge", action="store_true", help="only merge OUT's shard records into results.json/.md")
-    ap.add_argument("--save-frames", type=Path, default=None,
-                    help="write per-step overlays, one GIF and one heatmap sheet per episode")
-    ap.add_argument("--save-every", type=int, default=1,
-                    help="with --save-frames: every k-th control step (a query is drawn when its action chunk "
-                    "covers a multiple of k)")
-    ap.add_argument("--retry-errors", action="store_true",
-                    help="rerun episodes recorded with an error (interrupted ones always rerun)")
-    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch CPU threads (default on CPU: 1, the renderer shares the cores)")
-    ap.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                    help="more jnd_patch.apply options, e.g. --option k_stable=150 --option compress_views=(0,)")
     return ap.parse_args(argv)
 
 
-def parse_options(items: list[str]) -> dict[str, object]:
-    """``KEY=VALUE`` pairs; values are Python literals (numbers, tuples, True) or plain strings."""
-    out: dict[str, object] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise JNDPatchError(f"--option {item!r}: expected KEY=VALUE, e.g. k_stable=150")
-        try:
-            out[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            out[key] = value
-    return out
-
-
 def config(args: argparse.Namespace) -> RolloutConfig:
-    return RolloutConfig(model=args.model, suites=args.suite, task_ids=args.task_ids, trials=args.trials,
-                         policies=args.policy, ratios=args.ratios, rankers=args.ranker, estimator=args.estimator,
-                         seed=args.seed, device=args.device, dtype=args.dtype, max_steps=args.max_steps,
-                         out=args.out, shard=parse_shard(args.shard), save_frames=args.save_frames,
-                         save_every=args.save_every, retry_errors=args.retry_errors, progress=not args.no_progress,
-                         threads=args.threads, options=parse_options(args.option))
+    return from_args(RolloutConfig, args)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,6 +4,7 @@ from .errors import EstimatorFileError, InputError, JNDPatchError, SettingsError
 from .estimators import EstimatorConfig, JNDEstimator, load_estimator, save_estimator
 from .layout import VisualLayout
 from .patch import PatchHandle, PatchSettings, apply, remove
+from .rankers import RANKERS, Ranker, RankInputs, register_ranker
 from .state import StepReport
 
 __version__ = "0.1.0"
@@ -16,12 +17,16 @@ __all__ = [
     "JNDPatchError",
     "PatchHandle",
     "PatchSettings",
+    "RANKERS",
+    "RankInputs",
+    "Ranker",
     "SettingsError",
     "StepReport",
     "UnsupportedModelError",
     "VisualLayout",
     "apply",
     "load_estimator",
+    "register_ranker",
     "remove",
     "save_estimator",
 ]

@@ -22,6 +22,7 @@ also carries ``training_model`` (:class:`OFTTrainingModel`) for estimator traini
 from __future__ import annotations
 
 import json
+import os
 import re
 import warnings
 import zlib
@@ -38,16 +39,8 @@ from .errors import JNDPatchError, UnsupportedModelError
 from .flops import prefill_flops
 from .hooks import compat
 from .layout import LAYOUT_ATTR, VisualLayout, oft_layout, resolve_model
-from .tiny import (
-    ACTION_DIM,
-    EMPTY_TOKEN,
-    PROPRIO_DIM,
-    TinyOFT,
-    TinyOpenVLA,
-    frames_to_pixel_values,
-    images_to_frames,
-    with_empty_token,
-)
+from .openvla import ACTION_DIM, EMPTY_TOKEN, PROPRIO_DIM, frames_to_pixel_values, images_to_frames, with_empty_token
+from .tiny import TinyOFT, TinyOpenVLA
 
 SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")
 PROMPT = "In: What action should the robot take to {}?\nOut:"
@@ -81,8 +74,9 @@ class Policy:
     ``predict`` returns float64 ``(chunk, 7)``: exactly what the model's own
     ``predict_action`` returns, i.e. un-normalised end-effector deltas (xyz, axis-angle xyz)
     and the gripper in the training-data convention (about 0 = close, 1 = open), NOT yet
-    post-processed for LIBERO (``2x - 1``, sign, invert: NOTES section 3, done by the rollout
-    code). The tiny models return normalised, random values that mean nothing.
+    post-processed for LIBERO (``2x - 1``, sign, invert, as the public evaluation does: done by
+    ``jnd_patch.libero.protocol.postprocess_gripper`` in the rollout). The tiny models return
+    normalised, random values that mean nothing.
     """
 
     name: str
@@ -221,6 +215,15 @@ def detect_family_dir(path: str | Path) -> str:
 
 
 def resolve_device(device: str | torch.device) -> torch.device:
+    """The one device resolver of the package (policies, rollouts).
+
+    ``auto``: CUDA if present, else CPU; plain ``cuda`` is ``cuda:LOCAL_RANK`` (one GPU per
+    ``accelerate launch`` process). CUDA asked for but absent, or an index not visible, is refused.
+    """
+    if device == "auto":
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    if device == "cuda" and torch.cuda.is_available():
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as e:
@@ -369,8 +372,8 @@ def _real_policy(name: str, family: str, device: torch.device, dtype: torch.dtyp
     if not compat.remote_code_works():
         raise JNDPatchError(
             f"OpenVLA's hub code (trust_remote_code) breaks on transformers >= {compat.REMOTE_CODE_BREAKS} "
-            f"(NOTES section 1); this is {compat.VERSION}: install transformers==4.40.1 (OFT: its 4.40.1 fork, "
-            f"{OFT_INSTALL})"
+            f"(it was written against, and pins, transformers 4.40.1); this is {compat.VERSION}: "
+            f"install transformers==4.40.1 (OFT: its 4.40.1 fork, {OFT_INSTALL})"
         )
     oft = family == "oft"
     heads = _import_oft_code() if oft else {}
@@ -614,7 +617,13 @@ def load_component_state(path: str | Path) -> dict[str, torch.Tensor]:
 
 
 def _warn_if_causal() -> None:
-    """OFT needs bidirectional attention; stock transformers runs its Llama causal (NOTES section 2)."""
+    """Warn when this transformers runs Llama attention causal despite a 2D all-ones mask.
+
+    OpenVLA-OFT decodes its 56 action slots in one pass with bidirectional attention, which its
+    transformers fork provides; stock transformers keeps Llama causal, so later positions cannot
+    reach earlier ones' view of the slots and the success rate drops. Probed on a 1-layer model:
+    causal iff changing the last position leaves the first one's output unchanged.
+    """
     from transformers import LlamaConfig, LlamaModel
 
     cfg = LlamaConfig(vocab_size=8, hidden_size=8, intermediate_size=8, num_hidden_layers=1,

@@ -26,11 +26,11 @@ import torch
 from torch import nn
 
 from .errors import InputError, UnsupportedModelError, check_bool, check_int, check_real, check_str, describe
+from .openvla import ACTION_DIM as OFT_ACTION_DIM
+from .openvla import IMAGENET_MEAN, IMAGENET_STD
+from .openvla import NUM_ACTIONS_CHUNK as OFT_CHUNK
 
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 REFERENCE_DEPTH = 32  # the layer indices of the paper's defaults are for Llama-2-7B
-OFT_CHUNK, OFT_ACTION_DIM = 8, 7  # OpenVLA-OFT's LIBERO constants (prismatic.vla.constants)
 LAYOUT_ATTR = "jnd_layout"  # a model may declare its own VisualLayout here
 
 

@@ -1,196 +1,36 @@
-"""``apply`` / ``remove`` and the handle that drives the hooks step by step."""
+"""``apply`` / ``remove`` and the handle that installs the hooks and drives them step by step.
+
+The handle owns the lifecycle (install, ``reset``, ``disabled``, ``remove``), the hooks
+(camera frames in, the decoder's pre / post hooks) and the episode state; how a step is
+compressed is the paradigm's (``jnd_patch.paradigms``), how tokens are ordered the
+ranker's (``jnd_patch.rankers``).
+"""
 
 from __future__ import annotations
 
+import copy
 import inspect
-import math
 import weakref
-from dataclasses import dataclass
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import torch
 from torch import nn
 
-from . import selection as sel
-from .errors import (
-    InputError,
-    JNDPatchError,
-    SettingsError,
-    check_bool,
-    check_int,
-    check_real,
-    check_str,
-    describe,
-)
+from .errors import InputError, JNDPatchError, SettingsError, check_int, describe
 from .estimators import JNDEstimator
 from .flops import relative_flops
 from .hooks import compat
 from .hooks.forwards import attention_forward, layer_forward
 from .hooks.install import Attachments
-from .layout import REFERENCE_DEPTH, VisualLayout, resolve_model, scale_layer, scale_layers
-from .rankers import (
-    NEEDS_ACTION_HISTORY,
-    NEEDS_ATTENTION,
-    NEEDS_PREFILL_ROW,
-    RANKERS,
-    RankInputs,
-    check_ranker,
-    rank,
-    temporal_guide,
-)
-from .state import DecodeContext, EpisodeState, StepPlan, StepReport
+from .layout import VisualLayout, resolve_model
+from .paradigms import PARADIGMS, Paradigm, StepInputs
+from .rankers import Ranker, check_ranker
+from .settings import ALL_POLICIES, SCHEDULES, PatchSettings
+from .state import DeferredSelection, EpisodeState, StepPlan, StepReport
 
-SCHEDULES = ("vla_cache", "uniform")
-PRUNING = "budgeted"
-THRESHOLD = "jnd_threshold"  # KV reuse of the tokens whose change is within the estimator's tolerance
-ALL_POLICIES = (*sel.POLICIES, THRESHOLD, PRUNING)
-_MARGIN_HINT = " (alpha: a token is reused when ||f_t - f_t-1|| <= alpha * ||G(f_t)||)"
-# VLA-Cache's candidate sizes per 256-token view (NOTES section 4): OpenVLA keeps 130 stable and
-# protects 120; OFT keeps 150 stable per view and protects 100 (50 per view of two).
-K_STABLE = {"openvla_oft": 150}
-K_PROTECT = {"openvla_oft": 50}
-DEFAULT_K_STABLE, DEFAULT_K_PROTECT = 130, 120
 _PATCHED: weakref.WeakKeyDictionary[nn.Module, PatchHandle] = weakref.WeakKeyDictionary()
-
-
-@dataclass(frozen=True)
-class PatchSettings:
-    """Compression options. Layer indices are for a 32-layer backbone (scaled otherwise).
-
-    KV reuse (``soft`` / ``strict_guarded``): ``layers``, ``schedule``, ``attn_layer``,
-    ``guard_fraction``, ``growth``. Pruning (``budgeted``): ``prune_layer``,
-    ``prune_first_step`` (prune by score alone when no previous step exists; Algorithm 2
-    itself does not prune then). Both: ``tau``, ``k_stable`` / ``k_protect`` (per view; None =
-    VLA-Cache's values for the backbone, ``K_STABLE`` / ``K_PROTECT``, scaled with the view
-    size; ``k_protect`` is K_a for pruning) and
-    ``compress_views`` (view indices that may be compressed, e.g. ``(0,)`` = primary only;
-    None = all). JND-threshold reuse (``jnd_threshold``): ``margin`` (alpha); ``ratio`` is its
-    cap (at most ``ratio * N`` reused; 1 = no cap), the schedule and guard as for KV reuse.
-    ``vla_pruner`` ranker: ``pruner_window`` steps of action attention smoothed with weight
-    ``pruner_decay ** age``.
-    """
-
-    policy: str = "strict_guarded"
-    ratio: float = 0.6
-    ranker: str = "jnd"
-    schedule: str = "vla_cache"
-    layers: tuple[int, ...] = (2, 6, 9, 11)
-    attn_layer: int = 15
-    prune_layer: int = 3
-    prune_first_step: bool = False
-    tau: float = 0.996
-    k_stable: int | None = None
-    k_protect: int | None = None
-    guard_fraction: float = 0.1
-    growth: float = 0.55
-    compress_views: tuple[int, ...] | None = None
-    seed: int = 0
-    scale_layers: bool = True
-    margin: float = 1.0
-    pruner_window: int = 3
-    pruner_decay: float = 0.8
-
-    def __post_init__(self) -> None:
-        """Every option typed and in range; numbers are stored as plain Python ints / floats."""
-        put = lambda name, value: object.__setattr__(self, name, value)  # noqa: E731
-        check_str("policy", self.policy, ALL_POLICIES)
-        if self.threshold:  # a cap, so every value up to "all" means something; the guard always stays
-            put("ratio", check_real("ratio", self.ratio, 0.0, 1.0,
-                                    hint=" (jnd_threshold: the most visual tokens reused; 1 = no cap)"))
-        else:
-            put("ratio", check_real("ratio", self.ratio, 0.0, 1.0, high_open=True,
-                                    hint=" (the fraction of visual tokens compressed)"))
-        check_str("ranker", self.ranker, tuple(RANKERS))
-        if self.threshold and self.ranker != "jnd":
-            raise SettingsError(f"ranker {self.ranker!r} has no role under policy 'jnd_threshold': the estimator's "
-                                "tolerance decides which tokens are reused; leave ranker='jnd' (the default)")
-        put("margin", _positive_real("margin", self.margin, _MARGIN_HINT))
-        if not self.threshold and self.margin != 1.0:
-            raise SettingsError(f"margin applies to policy='jnd_threshold' only, got margin={self.margin!r} with "
-                                f"policy={self.policy!r}; drop margin or use policy='jnd_threshold'")
-        put("pruner_window", check_int("pruner_window", self.pruner_window, 1,
-                                       hint=" (control steps of action attention the vla_pruner ranker smooths)"))
-        put("pruner_decay", check_real("pruner_decay", self.pruner_decay, 0.0, 1.0,
-                                       hint=" (the vla_pruner ranker's weight per step of age)"))
-        check_str("schedule", self.schedule, SCHEDULES)
-        put("prune_first_step", check_bool("prune_first_step", self.prune_first_step))
-        put("scale_layers", check_bool("scale_layers", self.scale_layers))
-        put("layers", self._layer_indices("layers", self.layers))
-        put("attn_layer", self._layer_indices("attn_layer", (self.attn_layer,))[0])
-        put("prune_layer", self._layer_indices("prune_layer", (self.prune_layer,))[0])
-        put("tau", check_real("tau", self.tau, -1.0, 1.0, hint=" (a cosine-similarity threshold)"))
-        for name in ("k_stable", "k_protect"):
-            value = getattr(self, name)
-            if value is not None:
-                put(name, check_int(name, value, 0, hint=" (tokens per 256-token view; None = the backbone's default)"))
-        put("guard_fraction", check_real("guard_fraction", self.guard_fraction, 0.0, 1.0,
-                                         hint=" (the fraction of visual tokens never reused)"))
-        put("growth", check_real("growth", self.growth, 0.0, 1.0, hint=" (the damping of schedule increases)"))
-        put("seed", check_int("seed", self.seed))
-        if self.compress_views is not None:
-            views = self._sequence("compress_views", self.compress_views)
-            put("compress_views", tuple(sorted({check_int("compress_views", v, 0) for v in views})))
-            if not self.compress_views:
-                raise SettingsError("compress_views must name at least one view (or be None for all)")
-
-    @staticmethod
-    def _sequence(name: str, value: Any) -> tuple:
-        """One value or a list / tuple of them -> a tuple (strings and sets are refused)."""
-        if isinstance(value, (list, tuple)):
-            return tuple(value)
-        if isinstance(value, (str, bytes, set, frozenset, dict)):
-            raise SettingsError(f"{name} must be an integer or a tuple of integers, got {describe(value)}")
-        return (value,)
-
-    def _layer_indices(self, name: str, value: Any) -> tuple[int, ...]:
-        """Integer decoder-layer indices; with ``scale_layers`` they must be layers of the 32-layer reference."""
-        values = self._sequence(name, value)
-        if not values:
-            raise SettingsError(f"{name} must name at least one controlled decoder layer")
-        if not self.scale_layers:
-            return tuple(check_int(name, v) for v in values)
-        hint = (f" (with scale_layers=True indices are layers of the {REFERENCE_DEPTH}-layer reference, scaled to "
-                "the model; pass scale_layers=False to give this model's own indices)")
-        return tuple(check_int(name, check_int(name, v), 1, REFERENCE_DEPTH - 1, hint=hint) for v in values)
-
-    @property
-    def pruning(self) -> bool:
-        return self.policy == PRUNING
-
-    @property
-    def threshold(self) -> bool:
-        return self.policy == THRESHOLD
-
-
-def _positive_real(name: str, value: Any, hint: str) -> float:
-    """A finite real number > 0 (``check_real`` has closed bounds only)."""
-    try:
-        v = None if isinstance(value, (bool, str, bytes)) else float(value)
-    except (TypeError, ValueError):
-        v = None  # not a number: check_real names the type
-    if v is not None and not (math.isfinite(v) and v > 0):
-        raise SettingsError(f"{name} must be a finite number > 0, got {value!r}{hint}")
-    return check_real(name, value, hint=hint)
-
-
-@dataclass
-class _Resolved:
-    layers: tuple[int, ...]
-    attn_layer: int
-    prune_layer: int
-    rank_layer: int
-    own_from: int
-    schedule_from: int  # first layer whose entropy the vla_cache schedule reads (KV reuse)
-    action_until: int  # KV reuse: action rows recorded at layers < this (vla_pruner); 0: none
-    num_layers: int
-    hidden: int
-    intermediate: int
-    k_stable: int
-    k_protect: int
-    views: tuple[int, ...]  # compressed views
-    compress_idx: torch.Tensor  # their visual indices
-    blocked_idx: torch.Tensor  # visual indices never compressed (the other views)
-    budget: int  # visual tokens compressed per step (deepest layer)
 
 
 class PatchHandle:
@@ -205,16 +45,18 @@ class PatchHandle:
         self.model, self.decoder, self.layout = model, resolved.decoder, resolved.layout
         self.settings = settings
         self.estimator = estimator
-        if settings.threshold and estimator is None:
-            raise SettingsError("policy 'jnd_threshold' needs an estimator: a token is reused when its change since "
-                                "the previous step is within margin * ||G(f)||, the estimator's tolerance; pass "
-                                "jnd_patch.load_estimator(path), or choose policy='strict_guarded' with another "
-                                f"ranker ({', '.join(repr(r) for r in RANKERS if r != 'jnd')})")
-        check_ranker(settings.ranker, estimator)
+        paradigm_class = PARADIGMS[settings.policy]
+        paradigm_class.check_estimator(estimator)
+        self.ranker: Ranker = check_ranker(settings.ranker, estimator)
         self._check_estimator()
         if estimator is not None:  # scores are computed next to the features, in the estimator's dtype
-            estimator.to(next(self.decoder.parameters()).device).eval()
-        self._cfg = self._resolve_layers()
+            device = next(self.decoder.parameters()).device
+            if next(estimator.parameters()).device != device:  # a copy: the caller's estimator stays put
+                estimator = copy.deepcopy(estimator).to(device)
+            self.estimator = estimator
+        self._rng = torch.Generator().manual_seed(settings.seed)
+        self.paradigm: Paradigm = paradigm_class(settings, self.layout, self.decoder, self.ranker, estimator,
+                                                 self._rng)
         self.state = EpisodeState()
         self.last_step: StepReport | None = None
         self.plan: StepPlan | None = None
@@ -222,7 +64,7 @@ class PatchHandle:
         self._manual_frames: torch.Tensor | None = None
         self._frames_now: torch.Tensor | None = None
         self._in_prefill = False
-        self._rng = torch.Generator().manual_seed(settings.seed)
+        self._disabled = False
         if model in _PATCHED or self.decoder in _PATCHED:
             raise JNDPatchError(
                 f"jnd-patch is already applied to this {type(model).__name__}; call "
@@ -254,6 +96,25 @@ class PatchHandle:
         """
         self._manual_frames = None
         self._manual_frames = self.layout.check_frames(frame)
+
+    @contextmanager
+    def disabled(self) -> Iterator[PatchHandle]:
+        """Inside, the model runs exactly as unpatched (as PEFT's ``disable_adapter()``); the patch stays.
+
+        The hooks stay installed but let every call through to transformers' own forwards, and
+        the episode state is neither read nor changed: a vanilla evaluation row needs no
+        remove / re-apply, and the episode goes on after the block as if those calls had not
+        happened. Nests; ``set_frame`` frames given inside are dropped.
+        """
+        before = self._disabled
+        self._disabled = True
+        self.plan = None
+        try:
+            yield self
+        finally:
+            self._disabled = before
+            self.plan, self._in_prefill = None, False
+            self._pixel_values = self._manual_frames = None
 
     def remove(self) -> None:
         """Restore every patched forward, drop every hook and copy guard; the model is the original again."""
@@ -288,68 +149,34 @@ class PatchHandle:
 
     # ---- set-up -----------------------------------------------------------------------
     def _check_estimator(self) -> None:
-        est, lay = self.estimator, self.layout
-        if est is None:
+        estimator, layout = self.estimator, self.layout
+        if estimator is None:
             return
-        if not isinstance(est, JNDEstimator):
+        if not isinstance(estimator, JNDEstimator):
             raise JNDPatchError(
                 f"estimator must be a jnd_patch.JNDEstimator (from jnd_patch.load_estimator), got "
-                f"{type(est).__name__}"
+                f"{type(estimator).__name__}"
             )
-        bad = [name for name, p in est.named_parameters() if not bool(torch.isfinite(p).all())]
+        bad = [name for name, p in estimator.named_parameters() if not bool(torch.isfinite(p).all())]
         if bad:
             raise JNDPatchError(f"estimator parameters hold NaN / inf ({', '.join(bad[:3])}"
                                 f"{', ...' if len(bad) > 3 else ''}): its scores would be NaN; retrain it or load "
                                 "an earlier checkpoint")
-        cfg, hidden = est.config, self.decoder.config.hidden_size
-        views = lay.views if self.settings.compress_views is None else len(self.settings.compress_views)
+        config, hidden = estimator.config, self.decoder.config.hidden_size
+        views = layout.views if self.settings.compress_views is None else len(self.settings.compress_views)
         problems = []
-        if cfg.dim != hidden:
-            problems.append(f"feature width {cfg.dim} != model hidden size {hidden}")
-        if cfg.views != views or cfg.grid != lay.grid:
-            problems.append(f"{cfg.views} view(s) of grid {cfg.grid} != the {views} compressed view(s) of grid "
-                            f"{lay.grid} (model has {lay.views})")
-        if lay.backbone != "custom" and cfg.backbone not in (lay.backbone, "custom"):
-            problems.append(f"trained for backbone {cfg.backbone!r}, model is {lay.backbone!r}")
+        if config.dim != hidden:
+            problems.append(f"feature width {config.dim} != model hidden size {hidden}")
+        if config.views != views or config.grid != layout.grid:
+            problems.append(f"{config.views} view(s) of grid {config.grid} != the {views} compressed view(s) of "
+                            f"grid {layout.grid} (model has {layout.views})")
+        if layout.backbone != "custom" and config.backbone not in (layout.backbone, "custom"):
+            problems.append(f"trained for backbone {config.backbone!r}, model is {layout.backbone!r}")
         if problems:
             raise JNDPatchError(
                 "estimator does not fit this model: " + "; ".join(problems)
                 + ". Load an estimator trained for this checkpoint (or train one)."
             )
-
-    def _resolve_layers(self) -> _Resolved:
-        s, n = self.settings, len(self.decoder.layers)
-        if s.scale_layers:
-            layers, attn_layer = scale_layers(s.layers, n), scale_layer(s.attn_layer, n)
-            prune_layer = scale_layer(s.prune_layer, n)
-        else:
-            layers, attn_layer, prune_layer = tuple(sorted(set(s.layers))), s.attn_layer, s.prune_layer
-        used = {"prune_layer": (prune_layer,)} if s.pruning else {"layers": layers, "attn_layer": (attn_layer,)}
-        for name, idx in used.items():
-            if not all(0 < i < n for i in idx):
-                raise JNDPatchError(f"{name} {idx if len(idx) > 1 else idx[0]} outside 1..{n - 1} for this "
-                                    f"{n}-layer decoder (indices after scaling; scale_layers={s.scale_layers})")
-        views = s.compress_views if s.compress_views is not None else tuple(range(self.layout.views))
-        if not all(0 <= v < self.layout.views for v in views):
-            raise JNDPatchError(f"compress_views {views} outside the model's views 0..{self.layout.views - 1}")
-        first = prune_layer if s.pruning else layers[0]
-        rank_layer = first - 1 if s.ranker in NEEDS_ATTENTION else -1
-        schedule_from = min(layers[0], attn_layer, *([rank_layer] if rank_layer >= 0 else []))
-        history = s.ranker in NEEDS_ACTION_HISTORY  # KV reuse records action rows at the layers before K too
-        own_from = 0 if s.pruning or history else schedule_from
-        action_until = first if history and not s.pruning else 0
-        scale = self.layout.tokens_per_view / 256
-        backbone = self.layout.backbone
-        k_stable = s.k_stable if s.k_stable is not None else K_STABLE.get(backbone, DEFAULT_K_STABLE)
-        k_protect = s.k_protect if s.k_protect is not None else K_PROTECT.get(backbone, DEFAULT_K_PROTECT)
-        cfg = self.decoder.config
-        device = next(self.decoder.parameters()).device
-        lay = self.layout
-        blocked = tuple(v for v in range(lay.views) if v not in views)
-        return _Resolved(layers, attn_layer, prune_layer, rank_layer, own_from, schedule_from, action_until, n,
-                         cfg.hidden_size, cfg.intermediate_size, round(k_stable * scale), round(k_protect * scale),
-                         views, lay.view_indices(views, device), lay.view_indices(blocked, device),
-                         round(s.ratio * len(views) * lay.tokens_per_view))
 
     def _install(self) -> None:
         add = self._attached
@@ -369,36 +196,42 @@ class PatchHandle:
             add.add_hook(self.model, self.model.register_forward_pre_hook(self._before_model, with_kwargs=True))
 
     def _get_plan(self) -> StepPlan | None:
-        return self.plan
+        return None if self._disabled else self.plan
 
     # ---- hooks ------------------------------------------------------------------------
     def _before_backbone(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
-        pv = args[0] if args else kwargs.get("pixel_values")
-        if isinstance(pv, torch.Tensor):  # other inputs (a dict of views) give no frame: set_frame then
-            self._take_pixel_values(pv)
+        if self._disabled:
+            return
+        pixel_values = args[0] if args else kwargs.get("pixel_values")
+        if isinstance(pixel_values, torch.Tensor):  # other inputs (a dict of views) give no frame: set_frame then
+            self._take_pixel_values(pixel_values)
 
     def _before_model(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
-        pv = kwargs.get("pixel_values")
-        if pv is None and args:
-            pv = self._model_signature.bind_partial(*args, **kwargs).arguments.get("pixel_values")
-        if pv is not None:  # also on decode steps (generate may pass them): checked, then dropped there
-            self._take_pixel_values(pv)
+        if self._disabled:
+            return
+        pixel_values = kwargs.get("pixel_values")
+        if pixel_values is None and args:
+            pixel_values = self._model_signature.bind_partial(*args, **kwargs).arguments.get("pixel_values")
+        if pixel_values is not None:  # also on decode steps (generate may pass them): checked, then dropped there
+            self._take_pixel_values(pixel_values)
 
-    def _take_pixel_values(self, pv: Any) -> None:
+    def _take_pixel_values(self, pixel_values: Any) -> None:
         """Check the images where they enter (shape, dtype, NaN / inf) and keep them for the prefill."""
         try:
-            self.layout.check_pixel_values(pv)
+            self.layout.check_pixel_values(pixel_values)
         except InputError as exc:
             self._refuse(str(exc))
-        self._pixel_values = pv
+        self._pixel_values = pixel_values
 
     def _after_projector(self, module: nn.Module, args: tuple, output: Any) -> None:
         """The backbone's visual token count must be the layout's (a whole view's or all views')."""
-        lay = self.layout
+        layout = self.layout
+        if self._disabled:
+            return
         if isinstance(output, torch.Tensor) and output.dim() == 3 and output.shape[1] not in (
-                lay.num_visual, lay.tokens_per_view):
+                layout.num_visual, layout.tokens_per_view):
             self._refuse(f"the projector gave {output.shape[1]} visual tokens, the layout expects "
-                         f"{lay.num_visual} ({lay.summary()}); the images do not fit the model, or pass "
+                         f"{layout.num_visual} ({layout.summary()}); the images do not fit the model, or pass "
                          "layout= with the model's views and grid")
 
     def _refuse(self, message: str) -> None:
@@ -409,6 +242,8 @@ class PatchHandle:
 
     def _before_decoder(self, module: nn.Module, args: tuple, kwargs: dict) -> None:
         self.plan, self._in_prefill = None, False
+        if self._disabled:
+            return
         embeds = kwargs.get("inputs_embeds")
         ids = kwargs.get("input_ids", args[0] if args else None)
         x = embeds if embeds is not None else ids
@@ -442,38 +277,33 @@ class PatchHandle:
                          "vision backbone / projector weights")
         self._in_prefill = True
         self.state.decode = None
-        s = self.settings
-        self.state.close_action_attention(s.pruner_window if s.ranker in NEEDS_ACTION_HISTORY else 0)
+        window = self.settings.pruner_window if self.ranker.needs_action_history else 0
+        self.state.close_action_attention(window)
         self.plan = self._plan_step(embeds, kwargs.get("position_ids"))
 
     def _short_prefill(self, n: int) -> None:
         """A first call too short for the layout: refused when it came with images, else run unpatched."""
-        lay = self.layout
-        need = (f"the layout needs at least {lay.min_prefill} ({lay.summary()}, then {lay.text_start_offset} "
-                f"other token(s), >= 1 text query and {lay.text_end_offset} trailing token(s))")
+        layout = self.layout
+        need = (f"the layout needs at least {layout.min_prefill} ({layout.summary()}, then "
+                f"{layout.text_start_offset} other token(s), >= 1 text query and {layout.text_end_offset} "
+                "trailing token(s))")
         if self._pixel_values is not None or self._manual_frames is not None:
             self._refuse(f"a prefill of {n} tokens cannot hold the visual layout: {need}. The images give fewer "
                          "visual tokens than the layout says (another image size, or fewer views than the "
                          "layout's)")
         self._pixel_values = self._manual_frames = self._frames_now = None
-        report = self._report()
+        report = self.paradigm.new_report(self.state.step)
         report.note = f"unpatched: a {n}-token call without images ({need})"
         self.last_step = report
 
-    def _report(self) -> StepReport:
-        s, c = self.settings, self._cfg
-        return StepReport(step=self.state.step, policy=s.policy, ranker=s.ranker, num_visual=self.layout.num_visual,
-                          compressible=int(c.compress_idx.numel()),
-                          reused={} if s.pruning else {i: 0 for i in c.layers})
-
     def _after_decoder(self, module: nn.Module, args: tuple, kwargs: dict, output: Any) -> None:
         plan, self.plan = self.plan, None
-        st = self.state
+        state = self.state
         if plan is not None:
-            st.add_action_attention(plan.action_sum, plan.action_count)
+            state.add_action_attention(plan.record.action_sum, plan.record.action_count)
         if plan is not None and not plan.prefill:
-            st.decode.total = plan.seq_len
-            st.decode.key_pos = torch.cat([st.decode.key_pos, plan.kept[0]])
+            state.decode.total = plan.seq_len
+            state.decode.key_pos = torch.cat([state.decode.key_pos, plan.kept[0]])
             return
         if not self._in_prefill:
             return
@@ -481,19 +311,11 @@ class PatchHandle:
         if not self._outputs_finite(plan, output):
             self._drop_history()
             return
-        if plan is not None and plan.new_kv:  # KV reuse: commit what the next step reuses
-            st.kv = plan.new_kv
-            st.prev_attention = plan.attention
-            st.prev_entropy = torch.stack([plan.entropy[i] for i in sorted(plan.entropy)]) if plan.entropy else None
-            st.final_visual = plan.final_visual
-            if plan.features is not None:
-                st.prev_features = plan.features
-        if plan is not None and plan.pruning:  # its decode steps record action attention
-            st.decode = DecodeContext(self._cfg.prune_layer, plan.seq_len, plan.kept[plan.last_layer])
-        elif plan is not None and plan.action_until:  # KV reuse, vla_pruner: so do these (full cache)
-            st.decode = DecodeContext(plan.action_until, plan.seq_len, plan.positions)
-        st.prev_frames = self._frames_now
-        st.step += 1
+        if plan is not None:
+            self.paradigm.commit(plan, state)
+            state.decode = self.paradigm.decode_context(plan)
+        state.prev_frames = self._frames_now
+        state.step += 1
 
     @staticmethod
     def _outputs_finite(plan: StepPlan | None, output: Any) -> bool:
@@ -505,19 +327,20 @@ class PatchHandle:
         hidden = output[0] if isinstance(output, (tuple, list)) or hasattr(output, "to_tuple") else output
         tensors = [hidden] if isinstance(hidden, torch.Tensor) else []
         if plan is not None:
-            tensors += [t for t in (plan.attention, plan.final_visual, plan.action_sum, *plan.entropy.values())
-                        if t is not None]
+            record = plan.record
+            tensors += [t for t in (record.protect_attention, record.final_visual, record.action_sum,
+                                    *record.entropy.values()) if t is not None]
         return all(bool(torch.isfinite(t).all()) for t in tensors)
 
     def _drop_history(self) -> None:
         """A non-finite step stores nothing: the next step is a full computation (as after ``reset``)."""
-        st, step = self.state, self.state.step
-        st.reset()
-        st.step = step + 1
-        st.dropped = f"step {step} gave NaN / inf outputs; nothing of it was kept"
+        state, step = self.state, self.state.step
+        state.reset()
+        state.step = step + 1
+        state.dropped = f"step {step} gave NaN / inf outputs; nothing of it was kept"
         if self.last_step is not None:
-            self.last_step.note = "; ".join(filter(None, [self.last_step.note, st.dropped + ", the next step runs "
-                                                          "in full"]))
+            self.last_step.note = "; ".join(filter(None, [self.last_step.note, state.dropped + ", the next step "
+                                                          "runs in full"]))
 
     # ---- planning ---------------------------------------------------------------------
     def _current_frames(self) -> torch.Tensor | None:
@@ -531,30 +354,31 @@ class PatchHandle:
         return None
 
     def _plan_decode(self, x: torch.Tensor, cache: Any, kwargs: dict) -> StepPlan | None:
-        """Decode steps after a pruned prefill run the plugin's path; all others the original."""
-        ctx = self.state.decode
-        if ctx is None or cache is None or compat.cache_length(cache) != ctx.total:
+        """Decode steps after a pruned prefill (or one recording action rows) run the plugin's path."""
+        context = self.state.decode
+        if context is None or cache is None or compat.cache_length(cache) != context.total:
             return None
         _check_unpadded(kwargs.get("attention_mask"))
         n = x.shape[1]
         positions = kwargs.get("position_ids")
-        positions = positions[0] if positions is not None else torch.arange(ctx.total, ctx.total + n,
+        positions = positions[0] if positions is not None else torch.arange(context.total, context.total + n,
                                                                             device=x.device)
         like = x if x.is_floating_point() else self.decoder.embed_tokens.weight[:1][None]
         cos, sin = compat.rotary_cos_sin(self.decoder, like, positions[None])
-        lay = self.layout
+        layout = self.layout
         return StepPlan.build_decode(
-            context=ctx, positions=positions, num_layers=self._cfg.num_layers, seq_len=ctx.total + n,
-            vis_start=lay.start, num_visual=lay.num_visual, causal=not lay.bidirectional, attn_layer=-1,
-            text_pos=positions[:0], cos=cos, sin=sin,
+            context=context, positions=positions, num_layers=self.paradigm.resolved.num_layers,
+            seq_len=context.total + n, vis_start=layout.start, num_visual=layout.num_visual,
+            causal=not layout.bidirectional, text_pos=positions[:0], cos=cos, sin=sin,
         )
 
     def _plan_step(self, embeds: torch.Tensor, position_ids: torch.Tensor | None) -> StepPlan | None:
-        s, c, lay, st = self.settings, self._cfg, self.layout, self.state
-        seq_len, n_vis = embeds.shape[1], lay.num_visual
-        if s.ratio == 0:
+        """The prefill's plan: uncompressed, then filled by the paradigm (now, or at layer K)."""
+        paradigm, layout, state = self.paradigm, self.layout, self.state
+        seq_len = embeds.shape[1]
+        if self.settings.ratio == 0:
             self._pixel_values = self._manual_frames = None
-            self.last_step = report = self._report()
+            self.last_step = report = paradigm.new_report(state.step)
             report.note = "ratio 0: original forward"
             return None
         frames = self._current_frames()
@@ -562,177 +386,44 @@ class PatchHandle:
             self._refuse("no camera frame for this step: call the model with pixel_values, or "
                          "handle.set_frame(frame) before each step for models without them")
         self._frames_now = frames
-        self.last_step = report = self._report()
-        report.note, st.dropped = st.dropped, ""
+        self.last_step = report = paradigm.new_report(state.step)
+        report.note, state.dropped = state.dropped, ""
         if position_ids is None:
             position_ids = torch.arange(seq_len, device=embeds.device)[None]
         cos, sin = compat.rotary_cos_sin(self.decoder, embeds, position_ids)
         device = embeds.device
-        action_pos = (lay.action_positions(seq_len, device) if lay.action_slots
+        action_pos = (layout.action_positions(seq_len, device) if layout.action_slots
                       else torch.tensor([seq_len - 1], device=device))
         plan = StepPlan.prefill_plan(
-            num_layers=c.num_layers, own_from=0 if s.pruning else c.own_from, device=device, seq_len=seq_len,
-            vis_start=lay.start, num_visual=n_vis, causal=not lay.bidirectional,
-            attn_layer=-1 if s.pruning else c.attn_layer, rank_layer=c.rank_layer, pruning=s.pruning,
-            record_entropy=not s.pruning and s.schedule == "vla_cache",
-            record_prefill=s.ranker in NEEDS_PREFILL_ROW, action_until=c.action_until, entropy_from=c.schedule_from,
-            prune_layer=c.prune_layer, action_pos=action_pos, text_pos=lay.text_positions(seq_len, device),
-            cos=cos, sin=sin, prev_kv=st.kv, prev_final=st.final_visual,
+            num_layers=paradigm.resolved.num_layers, device=device, seq_len=seq_len, vis_start=layout.start,
+            num_visual=layout.num_visual, causal=not layout.bidirectional, action_pos=action_pos,
+            text_pos=layout.text_positions(seq_len, device), cos=cos, sin=sin, stale_kv=state.kv,
+            stale_final=state.final_visual, **paradigm.plan_inputs(),
         )
-        features = embeds[0, lay.start : lay.end]
-        if s.threshold:  # the next step measures its change against these
-            plan.features = features.detach()
-        history = st.has_history(s.pruning, features=s.threshold)
+        features = embeds[0, layout.start : layout.end]
+        paradigm.start_plan(plan, features)
+        history = paradigm.has_history(state)
         if not history:
             report.note = "; ".join(filter(None, [report.note, "full computation (no previous step)"]))
-        if not (history or (s.pruning and s.prune_first_step)):
+        if not (history or paradigm.compresses_without_history()):
             return plan  # relative_flops stays 1.0
+        step = StepInputs(features=features, frames=frames, report=report, history=history)
 
         def compress(plan: StepPlan) -> None:
-            if s.pruning:
-                plan.fill_pruned(self._select_pruned(features, frames, report, history, plan.rank_rows), c.prune_layer)
-            elif s.threshold:
-                plan.fill_reuse(self._select_threshold(features, report))
-            else:
-                plan.fill_reuse(self._select_reused(features, frames, report, plan.rank_rows))
+            paradigm.select(plan, step, state)
             self._account(plan, report)
 
-        if c.rank_layer >= 0:  # FastV / SparseVLM read this forward's layer K-1 rows: decide at layer K
-            plan.compress_at, plan.on_compress = c.rank_layer + 1, compress
+        ranker_layer = paradigm.resolved.ranker_layer
+        if ranker_layer >= 0:  # FastV / SparseVLM read this forward's layer K-1 rows: decide at layer K
+            plan.deferred = DeferredSelection(layer=ranker_layer + 1, run=compress)
         else:
             compress(plan)
         return plan
 
     def _account(self, plan: StepPlan, report: StepReport) -> None:
-        c = self._cfg
-        report.relative_flops = relative_flops(plan.tokens_per_layer(c.num_layers), plan.seq_len,
-                                               c.hidden, c.intermediate)
-
-    def _candidates(self, frames: torch.Tensor, attention: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        """Stable set minus attention-protected set, per compressed view (eq. 11 / Alg. 1-2)."""
-        s, c, lay, st = self.settings, self._cfg, self.layout, self.state
-        per_view = lay.tokens_per_view
-        prev_frames = st.prev_frames.to(frames.device)
-        attention = attention.float().to(frames.device)
-        sims, stable, protected = [], [], []
-        for v in range(lay.views):
-            if v not in c.views:  # never compressed: no similarity needed
-                sims.append(frames.new_zeros(per_view))
-                continue
-            sim = sel.patch_similarity(frames[v], prev_frames[v], lay.patch)
-            sims.append(sim)
-            stable.append(sel.stable_set(sim, s.tau, c.k_stable) + v * per_view)
-            protected.append(sel.top_indices(attention[v * per_view : (v + 1) * per_view], c.k_protect) + v * per_view)
-        protected_all = torch.cat(protected)
-        return torch.cat(sims), sel.set_difference(torch.cat(stable), protected_all), protected_all
-
-    def _scores(self, features: torch.Tensor, similarity: torch.Tensor | None, kind: str,
-                report: StepReport, rows: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Ranker scores over all N visual tokens; views not compressed get -inf.
-
-        ``rows``: this forward's layer K-1 attention rows (attention rankers only).
-        """
-        c, n_vis = self._cfg, self.layout.num_visual
-        idx = c.compress_idx
-        sub = lambda t: None if t is None else t.to(features.device)[..., idx]  # noqa: E731
-        ranker, notes = self.settings.ranker, []
-        if similarity is None:  # first step (prune_first_step): no previous frame
-            similarity = features.new_ones(n_vis)
-            if ranker == "vla_cache":  # its cue needs a previous frame; never fall back to index order
-                ranker = "random"
-                notes.append("vla_cache: no previous frame on the first step; seeded random order")
-        guide = None
-        if ranker in NEEDS_ACTION_HISTORY:
-            guide = temporal_guide(self.state.action_history, self.settings.pruner_decay)
-        inputs = RankInputs(features=features[idx], similarity=similarity[idx].float(), estimator=self.estimator,
-                            score_kind=kind, generator=self._rng, budget=c.budget,
-                            last_row=sub(rows.get("last_row")), text_rows=sub(rows.get("text_rows")),
-                            prefill_row=sub(rows.get("prefill_row")), action_guide=sub(guide), notes=notes)
-        scores = torch.full((n_vis,), float("-inf"), device=features.device)
-        scores[idx] = rank(ranker, inputs).to(features.device).float()
-        if inputs.notes:
-            report.note = "; ".join(filter(None, [report.note, *inputs.notes]))
-        return scores
-
-    def _select_pruned(self, features: torch.Tensor, frames: torch.Tensor, report: StepReport,
-                       history: bool, rows: dict[str, torch.Tensor]) -> torch.Tensor:
-        """Algorithm 2 / eq. 12: TopK of the safe candidates by abs score, then filled by score."""
-        budget, blocked = self._cfg.budget, self._cfg.blocked_idx
-        if history:
-            similarity, candidates, protected = self._candidates(frames, self.state.prev_action_attention)
-        else:  # opt-in first step: no temporal cue, every compressible position is a candidate
-            similarity, protected, candidates = None, blocked[:0], self._cfg.compress_idx
-            report.note = "first step: pruned by score alone (prune_first_step=True)"
-        scores = self._scores(features, similarity, "abs", report, rows)
-        pruned, n_safe = sel.prune_order(scores, candidates, budget, blocked)
-        report.pruned = int(pruned.numel())
-        report.candidates = int(candidates.numel())
-        report.fallback = report.pruned - n_safe
-        report.selected, report.protected, report.guard, report.scores = pruned, protected, blocked, scores
-        return pruned
-
-    def _select_reused(self, features: torch.Tensor, frames: torch.Tensor, report: StepReport,
-                       rows: dict[str, torch.Tensor]) -> dict[int, torch.Tensor]:
-        """Algorithm 1: candidates, scores, budgets -> reuse set per controlled layer."""
-        s, c, st = self.settings, self._cfg, self.state
-        prev_attn = st.prev_attention.float().to(features.device)
-        similarity, candidates, protected = self._candidates(frames, prev_attn)
-        budget, blocked, n_comp = c.budget, c.blocked_idx, c.compress_idx.numel()
-        guard = blocked
-        if s.policy == "strict_guarded":
-            allowed = prev_attn.clone()
-            allowed[blocked] = float("-inf")
-            guard = torch.cat([blocked, sel.top_indices(allowed, sel.guard_size(n_comp, budget, s.guard_fraction))])
-        scores = self._scores(features, similarity, "rel", report, rows)
-        order, n_safe = sel.reuse_order(scores, candidates, budget, s.policy, guard)
-        counts = sel.layer_budgets(s.ratio, n_comp, self._layer_weights())
-        reuse = {i: order[: min(k, order.numel())] for i, k in zip(c.layers, counts, strict=True)}
-        report.reused = {i: int(r.numel()) for i, r in reuse.items()}
-        report.candidates = int(candidates.numel())
-        report.fallback = max(0, report.reused[c.layers[-1]] - n_safe)
-        report.selected, report.guard, report.protected, report.scores = reuse[c.layers[-1]], guard, protected, scores
-        return reuse
-
-    def _layer_weights(self) -> list[float]:
-        """Relative reuse per controlled layer (deepest = 1): VLA-Cache's entropy schedule or uniform."""
-        s, c, st = self.settings, self._cfg, self.state
-        if s.schedule == "vla_cache" and st.prev_entropy is not None:
-            return sel.entropy_schedule(st.prev_entropy, [i - c.schedule_from for i in c.layers], s.growth)
-        return [1.0] * len(c.layers)
-
-    def _tolerance(self, features: torch.Tensor) -> torch.Tensor:
-        """(n,) the estimator's absolute score ``||G(f)||`` per token, finite or refused."""
-        tol = self.estimator.scores(features[None], kind="abs")[0].to(features.device).float()
-        bad = int((~torch.isfinite(tol)).sum())
-        if bad:
-            raise JNDPatchError(f"the estimator gave NaN / inf tolerances for {bad} of {tol.numel()} visual tokens "
-                                "(estimator weights or features overflow?)")
-        return tol
-
-    def _select_threshold(self, features: torch.Tensor, report: StepReport) -> dict[int, torch.Tensor]:
-        """``jnd_threshold``: reuse the tokens whose change is within ``margin`` x tolerance, minus the guard.
-
-        Guard: as ``strict_guarded``'s, the top ``floor(guard_fraction * n)`` positions of the previous
-        step's text-to-vision attention (never shrunk: there is no exact budget to make room for).
-        """
-        s, c, st = self.settings, self._cfg, self.state
-        idx, device = c.compress_idx, features.device
-        current = features[idx]
-        change = sel.feature_change(current, st.prev_features.to(device)[idx])
-        tolerance = self._tolerance(current)
-        attention = st.prev_attention.float().to(device)[idx]
-        guard = sel.top_indices(attention, sel.guard_size(idx.numel(), 0, s.guard_fraction))
-        order, n_below = sel.threshold_order(change, tolerance, s.margin, guard, cap=c.budget)
-        order = idx[order]
-        counts = sel.layer_counts(order.numel(), self._layer_weights())
-        reuse = {i: order[:k] for i, k in zip(c.layers, counts, strict=True)}
-        scores = torch.full((self.layout.num_visual,), float("-inf"), device=device)
-        scores[idx] = sel.jnd_slack(change, tolerance, s.margin)
-        report.reused = {i: int(r.numel()) for i, r in reuse.items()}
-        report.candidates, report.fallback = n_below, 0
-        report.selected, report.scores = reuse[c.layers[-1]], scores
-        report.guard, report.protected = torch.cat([c.blocked_idx, idx[guard]]), idx[:0]
-        return reuse
+        resolved = self.paradigm.resolved
+        report.relative_flops = relative_flops(plan.tokens_per_layer(resolved.num_layers), plan.seq_len,
+                                               resolved.hidden, resolved.intermediate)
 
 
 def _check_unpadded(mask: torch.Tensor | None) -> None:
@@ -741,10 +432,11 @@ def _check_unpadded(mask: torch.Tensor | None) -> None:
 
 
 def apply(model: nn.Module, estimator: JNDEstimator | None = None, policy: str = "strict_guarded",
-          ratio: float = 0.6, *, ranker: str = "jnd", layout: VisualLayout | None = None,
+          ratio: float = 0.6, *, ranker: str | Ranker = "jnd", layout: VisualLayout | None = None,
           **options: Any) -> PatchHandle:
     """Patch a loaded Llama-based VLA in place; returns the handle (``.remove()`` undoes it).
 
+    ``ranker``: a registered name or a ``jnd_patch.rankers.Ranker`` instance of your own.
     ``options`` are the remaining :class:`PatchSettings` fields (schedule, layers, tau, ...).
     """
     unknown = set(options) - set(PatchSettings.__dataclass_fields__)
@@ -765,4 +457,4 @@ def remove(model: nn.Module) -> None:
     handle.remove()
 
 
-__all__ = ["apply", "remove", "PatchHandle", "PatchSettings"]
+__all__ = ["ALL_POLICIES", "SCHEDULES", "apply", "remove", "PatchHandle", "PatchSettings"]

@@ -2,16 +2,20 @@
 
 Each ranker only orders tokens; candidate sets, budgets, guards and hooks are shared
 (``jnd_patch.selection.reuse_order`` and the budgeted-pruning rule), so the paper's baselines
-differ from Action-JND in the ranking alone. The baselines' selection math is kept in pure
-tensor functions (``fastv_scores``, ``sparsevlm_raters``, ``sparsevlm_scores``,
-``max_min_diversity``, ``divprune_order``, ``temporal_guide``, ``vla_pruner_order``) that know
-nothing about models.
+differ from Action-JND in the ranking alone. A ranker is a :class:`Ranker` subclass with a
+``score()`` and the inputs it needs declared as class attributes (the patch records only
+what some ranker needs); ``@register_ranker`` makes it available by name, and
+``jnd_patch.apply(..., ranker=MyRanker())`` takes an instance that is not registered.
+The baselines' selection math is kept in pure tensor functions (``fastv_scores``,
+``sparsevlm_raters``, ``sparsevlm_scores``, ``max_min_diversity``, ``divprune_order``,
+``temporal_guide``, ``vla_pruner_order``) that know nothing about models.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import ClassVar, TypeVar
 
 import torch
 
@@ -31,7 +35,7 @@ class RankInputs:
     """
 
     features: torch.Tensor  # (N, D) projected visual tokens of this step
-    similarity: torch.Tensor  # (N,) patch cosine to the previous frame
+    similarity: torch.Tensor | None  # (N,) patch cosine to the previous frame; None: no previous frame
     estimator: JNDEstimator | None
     score_kind: str  # "rel" for KV reuse, "abs" for pruning
     generator: torch.Generator
@@ -210,54 +214,160 @@ def vla_pruner_order(levels: Sequence[torch.Tensor], features: torch.Tensor, bud
     return torch.cat([outside, tail]).to(features.device)
 
 
-def _jnd(x: RankInputs) -> torch.Tensor:
-    return x.estimator.scores(x.features[None], kind=x.score_kind)[0].to(x.features.device)
+class Ranker:
+    """Orders the visual tokens of one control step for compression: ``score()``, higher = compressed first.
+
+    Subclasses declare what they read, so the patch records it (and only it):
+
+    - ``needs_estimator``: ``inputs.estimator`` (``apply`` refuses ``estimator=None``);
+    - ``needs_layer_rows``: this forward's layer K-1 attention, ``inputs.last_row`` and
+      ``inputs.text_rows`` (the patch then decides at layer K, inside the forward);
+    - ``needs_prefill_row``: ``inputs.prefill_row``, layer K-1 attention averaged over ALL rows;
+    - ``needs_action_history``: ``inputs.action_guide``, earlier steps' action-to-vision attention
+      (the plugin then also runs the layers before K and the decode steps, to record it);
+    - ``needs_previous_frame``: ``inputs.similarity`` (None on a first step, where it must fall back).
+
+    A ranker that cannot use an input it was given ``None`` for appends a note to ``inputs.notes``
+    and falls back; it never returns NaN / inf (``rank`` refuses them).
+    """
+
+    name: ClassVar[str] = "custom"
+    needs_estimator: ClassVar[bool] = False
+    needs_layer_rows: ClassVar[bool] = False
+    needs_prefill_row: ClassVar[bool] = False
+    needs_action_history: ClassVar[bool] = False
+    needs_previous_frame: ClassVar[bool] = False
+
+    @property
+    def needs_attention(self) -> bool:
+        """Whether it reads attention of this forward's layer K-1 (so the selection waits for layer K)."""
+        return self.needs_layer_rows or self.needs_prefill_row
+
+    def score(self, inputs: RankInputs) -> torch.Tensor:
+        """(N,) float scores over the visual tokens of ``inputs.features``; higher = compressed first."""
+        raise NotImplementedError
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}(name={self.name!r})"
 
 
-def _random(x: RankInputs) -> torch.Tensor:
+RANKERS: dict[str, type[Ranker]] = {}
+_R = TypeVar("_R", bound=type[Ranker])
+
+
+def register_ranker(cls: _R) -> _R:
+    """Class decorator: make ``cls`` available as ``ranker=cls.name``."""
+    if not cls.name or cls.name in RANKERS:
+        raise JNDPatchError(f"ranker name {cls.name!r} is empty or already registered ({sorted(RANKERS)})")
+    RANKERS[cls.name] = cls
+    return cls
+
+
+def random_scores(x: RankInputs) -> torch.Tensor:
+    """(N,) uniform draws from the step's seeded generator (``handle.reset(seed)`` restarts it)."""
     return torch.rand(x.features.shape[0], generator=x.generator).to(x.features.device)
 
 
-def _vla_cache(x: RankInputs) -> torch.Tensor:
-    # VLA-Cache's own cue: most temporally stable first (not sequence order, NOTES 4e).
-    return x.similarity.float()
+@register_ranker
+class JNDRanker(Ranker):
+    """Action-JND: the estimator's score of each projected token (``rel`` for KV reuse, ``abs`` for pruning)."""
+
+    name = "jnd"
+    needs_estimator = True
+
+    def score(self, x: RankInputs) -> torch.Tensor:
+        return x.estimator.scores(x.features[None], kind=x.score_kind)[0].to(x.features.device)
 
 
-def _fastv(x: RankInputs) -> torch.Tensor:
-    n = x.features.shape[0]
-    if x.last_row is None:
-        # FastV's code with no earlier layer to read (K = 0) keeps a random subset.
-        x.notes.append("fastv: no layer K-1 last-row attention given; random order, as FastV does at K=0")
-        return _random(x)
-    _check_row("last_row", x.last_row, n)
-    return fastv_scores(x.last_row).to(x.features.device)
+@register_ranker
+class RandomRanker(Ranker):
+    """A seeded random order: the floor every informed ranker must beat."""
+
+    name = "random"
+
+    def score(self, x: RankInputs) -> torch.Tensor:
+        return random_scores(x)
 
 
-def _sparsevlm(x: RankInputs) -> torch.Tensor:
-    n = x.features.shape[0]
-    if x.text_rows is None:
-        x.notes.append("sparsevlm: no layer K-1 text-row attention given; random order (no raters)")
-        return _random(x)
-    _check_rows("text_rows", x.text_rows, n)
-    raters = sparsevlm_raters(x.text_rows)
-    if raters.numel() == 0:
-        x.notes.append("sparsevlm: no text row above the mean visual relevance; all text rows rate")
-        raters = torch.arange(x.text_rows.shape[0], device=x.text_rows.device)
-    return sparsevlm_scores(x.text_rows, raters).to(x.features.device)
+@register_ranker
+class VLACacheRanker(Ranker):
+    """VLA-Cache's own cue: the most temporally stable patches first.
+
+    Not sequence order: VLA-Cache's code truncates its reusable set in sequence-index order,
+    which ranks by nothing. With no previous frame (``prune_first_step``) it has no cue and
+    uses a seeded random order, never index order.
+    """
+
+    name = "vla_cache"
+    needs_previous_frame = True
+
+    def score(self, x: RankInputs) -> torch.Tensor:
+        if x.similarity is None:
+            x.notes.append("vla_cache: no previous frame on the first step; seeded random order")
+            return random_scores(x)
+        return x.similarity.float()
 
 
-def _divprune(x: RankInputs) -> torch.Tensor:
-    n = x.features.shape[0]
-    budget = x.budget
-    if budget is None:
-        x.notes.append("divprune: no budget given; order = reverse of the full greedy max-min selection")
-        budget = n
+@register_ranker
+class FastVRanker(Ranker):
+    """FastV: the last query row's layer K-1 attention, least attended compressed first (``fastv_scores``)."""
+
+    name = "fastv"
+    needs_layer_rows = True
+
+    def score(self, x: RankInputs) -> torch.Tensor:
+        n = x.features.shape[0]
+        if x.last_row is None:
+            # FastV's code with no earlier layer to read (K = 0) keeps a random subset.
+            x.notes.append("fastv: no layer K-1 last-row attention given; random order, as FastV does at K=0")
+            return random_scores(x)
+        _check_row("last_row", x.last_row, n)
+        return fastv_scores(x.last_row).to(x.features.device)
+
+
+@register_ranker
+class SparseVLMRanker(Ranker):
+    """SparseVLM: the text raters' layer K-1 attention (``sparsevlm_raters`` / ``sparsevlm_scores``)."""
+
+    name = "sparsevlm"
+    needs_layer_rows = True
+
+    def score(self, x: RankInputs) -> torch.Tensor:
+        n = x.features.shape[0]
+        if x.text_rows is None:
+            x.notes.append("sparsevlm: no layer K-1 text-row attention given; random order (no raters)")
+            return random_scores(x)
+        _check_rows("text_rows", x.text_rows, n)
+        raters = sparsevlm_raters(x.text_rows)
+        if raters.numel() == 0:
+            x.notes.append("sparsevlm: no text row above the mean visual relevance; all text rows rate")
+            raters = torch.arange(x.text_rows.shape[0], device=x.text_rows.device)
+        return sparsevlm_scores(x.text_rows, raters).to(x.features.device)
+
+
+def _check_budget(budget: int, n: int) -> None:
     if not 0 <= budget <= n:
         raise JNDPatchError(f"budget {budget} outside [0, {n}] visual tokens; pass round(ratio * N)")
-    return order_to_scores(divprune_order(x.features, budget))
 
 
-def _vla_pruner(x: RankInputs) -> torch.Tensor:
+@register_ranker
+class DivPruneRanker(Ranker):
+    """DivPrune: keep a max-min diverse set of the projected tokens (``divprune_order``)."""
+
+    name = "divprune"
+
+    def score(self, x: RankInputs) -> torch.Tensor:
+        n = x.features.shape[0]
+        budget = x.budget
+        if budget is None:
+            x.notes.append("divprune: no budget given; order = reverse of the full greedy max-min selection")
+            budget = n
+        _check_budget(budget, n)
+        return order_to_scores(divprune_order(x.features, budget))
+
+
+@register_ranker
+class VLAPrunerRanker(Ranker):
     """VLA-Pruner (Liu et al. 2025; ``MINT-SJTU/VLA-Pruner``): dual-level TopK, then min-redundancy.
 
     Read from the public code (``src/openvla``: ``transformers/.../llama/modeling_llama.py``
@@ -280,65 +390,73 @@ def _vla_pruner(x: RankInputs) -> torch.Tensor:
     steps run unpruned; here the shared rules decide when to compress, and a missing level is
     left out and noted. A constant level (no information) is left out too.
     """
-    n = x.features.shape[0]
-    levels = []
-    for name, row, missing in (
-        ("prefill_row", x.prefill_row, "no layer K-1 prefill attention given"),
-        ("action_guide", x.action_guide, "no action-to-vision attention of earlier steps yet"),
-    ):
-        if row is None:
-            x.notes.append(f"vla_pruner: {missing}; that level left out")
-            continue
-        _check_row(name, row, n)
-        if bool((row == row.flatten()[0]).all()):
-            x.notes.append(f"vla_pruner: {name} is constant; that level left out")
-            continue
-        levels.append(row.to(x.features.device))
-    if not levels:
-        x.notes.append("vla_pruner: neither level available; seeded random order")
-        return _random(x)
-    budget = x.budget
-    if budget is None:
-        x.notes.append("vla_pruner: no budget given; TopK with K = 0 (every token in one order)")
-        budget = n
-    if not 0 <= budget <= n:
-        raise JNDPatchError(f"budget {budget} outside [0, {n}] visual tokens; pass round(ratio * N)")
-    return order_to_scores(vla_pruner_order(levels, x.features, budget))
+
+    name = "vla_pruner"
+    needs_prefill_row = True
+    needs_action_history = True
+
+    def score(self, x: RankInputs) -> torch.Tensor:
+        n = x.features.shape[0]
+        levels = []
+        for name, row, missing in (
+            ("prefill_row", x.prefill_row, "no layer K-1 prefill attention given"),
+            ("action_guide", x.action_guide, "no action-to-vision attention of earlier steps yet"),
+        ):
+            if row is None:
+                x.notes.append(f"vla_pruner: {missing}; that level left out")
+                continue
+            _check_row(name, row, n)
+            if bool((row == row.flatten()[0]).all()):
+                x.notes.append(f"vla_pruner: {name} is constant; that level left out")
+                continue
+            levels.append(row.to(x.features.device))
+        if not levels:
+            x.notes.append("vla_pruner: neither level available; seeded random order")
+            return random_scores(x)
+        budget = x.budget
+        if budget is None:
+            x.notes.append("vla_pruner: no budget given; TopK with K = 0 (every token in one order)")
+            budget = n
+        _check_budget(budget, n)
+        return order_to_scores(vla_pruner_order(levels, x.features, budget))
 
 
-RANKERS: dict[str, Callable[[RankInputs], torch.Tensor]] = {
-    "jnd": _jnd,
-    "random": _random,
-    "vla_cache": _vla_cache,
-    "fastv": _fastv,
-    "sparsevlm": _sparsevlm,
-    "divprune": _divprune,
-    "vla_pruner": _vla_pruner,
-}
-NEEDS_ESTIMATOR = {"jnd"}
-NEEDS_ATTENTION = frozenset({"fastv", "sparsevlm", "vla_pruner"})  # read this forward's rows at layer K-1
-NEEDS_ACTION_HISTORY = frozenset({"vla_pruner"})  # action-to-vision rows of earlier steps, under every policy
-NEEDS_PREFILL_ROW = frozenset({"vla_pruner"})  # the mean over all prefill rows at layer K-1
+def resolve_ranker(ranker: str | Ranker) -> Ranker:
+    """A registered name -> a new instance of its class; a ``Ranker`` instance -> itself."""
+    if isinstance(ranker, Ranker):
+        return ranker
+    if not isinstance(ranker, str) or ranker not in RANKERS:
+        raise JNDPatchError(f"unknown ranker {ranker!r}; use one of {sorted(RANKERS)} or a jnd_patch.rankers.Ranker")
+    return RANKERS[ranker]()
 
 
-def check_ranker(name: str, estimator: JNDEstimator | None) -> None:
-    if name not in RANKERS:
-        raise JNDPatchError(f"unknown ranker {name!r}; use one of {sorted(RANKERS)}")
-    if name in NEEDS_ESTIMATOR and estimator is None:
-        others = " / ".join(repr(r) for r in RANKERS if r not in NEEDS_ESTIMATOR)
+def check_ranker(ranker: str | Ranker, estimator: JNDEstimator | None) -> Ranker:
+    """The ranker, refused when it needs an estimator and none is given."""
+    instance = resolve_ranker(ranker)
+    if instance.needs_estimator and estimator is None:
+        others = " / ".join(repr(name) for name, cls in RANKERS.items() if not cls.needs_estimator)
         raise JNDPatchError(
-            f"ranker {name!r} needs an estimator: pass jnd_patch.load_estimator(path), or choose ranker={others}"
+            f"ranker {instance.name!r} needs an estimator: pass jnd_patch.load_estimator(path), or choose "
+            f"ranker={others}"
         )
+    return instance
 
 
-def rank(name: str, inputs: RankInputs) -> torch.Tensor:
-    """(N,) float scores of ranker ``name``, higher = compressed first; fallbacks are appended to ``inputs.notes``."""
-    scores = RANKERS[name](inputs)
+def rank(ranker: str | Ranker, inputs: RankInputs) -> torch.Tensor:
+    """(N,) float scores of ``ranker`` (a name or an instance), higher = compressed first.
+
+    Fallbacks are appended to ``inputs.notes``; a wrong shape or NaN / inf is refused (NaN sorts
+    arbitrarily: the "ranking" would silently be sequence order).
+    """
+    instance = resolve_ranker(ranker)
+    scores = instance.score(inputs)
     n = inputs.features.shape[0]
-    if scores.shape != (n,):
-        raise JNDPatchError(f"ranker {name!r} returned shape {tuple(scores.shape)}, expected ({n},)")
+    name = instance.name
+    if not isinstance(scores, torch.Tensor) or scores.shape != (n,):
+        got = tuple(scores.shape) if isinstance(scores, torch.Tensor) else type(scores).__name__
+        raise JNDPatchError(f"ranker {name!r} returned shape {got}, expected ({n},)")
     bad = int((~torch.isfinite(scores)).sum())
-    if bad:  # NaN sorts arbitrarily: the "ranking" would silently be sequence order
+    if bad:
         raise JNDPatchError(f"ranker {name!r} gave NaN / inf scores for {bad} of {n} visual tokens"
-                            + (" (estimator weights or features overflow?)" if name == "jnd" else ""))
+                            + (" (estimator weights or features overflow?)" if instance.needs_estimator else ""))
     return scores

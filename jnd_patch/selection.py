@@ -156,10 +156,15 @@ def entropy_schedule(entropies: torch.Tensor, controlled: list[int], growth: flo
 
 
 def attention_probs(
-    q: torch.Tensor, k: torch.Tensor, q_pos: torch.Tensor, causal: bool
+    q: torch.Tensor, k: torch.Tensor, q_pos: torch.Tensor, causal: bool, scale: float | None = None
 ) -> torch.Tensor:
-    """Softmax attention of query rows (H, t, hd) over keys (H, L, hd) at absolute positions."""
-    logits = (q.float() @ k.float().transpose(-1, -2)) / math.sqrt(q.shape[-1])
+    """Softmax attention of query rows (H, t, hd) over keys (H, L, hd) at absolute positions.
+
+    ``scale``: the module's factor on ``q @ k^T`` (None: ``1/sqrt(hd)``), so the recorded rows
+    are the attention the model computes.
+    """
+    logits = q.float() @ k.float().transpose(-1, -2)
+    logits = logits / math.sqrt(q.shape[-1]) if scale is None else logits * scale
     if causal:
         key_pos = torch.arange(k.shape[-2], device=k.device)
         logits = logits.masked_fill(key_pos[None, None, :] > q_pos[None, :, None], float("-inf"))
@@ -172,7 +177,7 @@ def mean_entropy(probs: torch.Tensor) -> torch.Tensor:
 
 
 def mean_attention(q: torch.Tensor, k: torch.Tensor, q_pos: torch.Tensor, causal: bool,
-                   chunk: int = 256) -> torch.Tensor:
+                   chunk: int = 256, scale: float | None = None) -> torch.Tensor:
     """(L,) head-mean attention of all query rows (H, t, hd) to each key, averaged over the rows.
 
     Row chunks bound the memory to (H, chunk, L) however long the prefill (OFT: ~600 rows).
@@ -180,7 +185,7 @@ def mean_attention(q: torch.Tensor, k: torch.Tensor, q_pos: torch.Tensor, causal
     total = q.new_zeros(k.shape[-2], dtype=torch.float32)
     for start in range(0, q.shape[-2], chunk):
         rows = slice(start, start + chunk)
-        total += attention_probs(q[:, rows], k, q_pos[rows], causal).mean(dim=0).sum(dim=0)
+        total += attention_probs(q[:, rows], k, q_pos[rows], causal, scale).mean(dim=0).sum(dim=0)
     return total / max(1, q.shape[-2])
 
 
@@ -199,10 +204,11 @@ def jnd_slack(change: torch.Tensor, tolerance: torch.Tensor, margin: float, eps:
     change tolerated); 1 for an unchanged token that has some tolerance; -1 for a change of twice
     the tolerance or more.
     Relative, so the order does not depend on ``margin`` and a token with no tolerance
-    (T = 0) is inside only if it did not change.
+    (T = 0) is inside only if it did not change. Float64: at a large margin (a cap-only setting)
+    ``1 - c / (a*T)`` sits near 1, where float32 would round neighbouring tokens into ties.
     """
-    allowed = margin * tolerance.float()
-    return ((allowed - change.float()) / (allowed + eps)).clamp(min=-1.0)
+    allowed = margin * tolerance.double()
+    return ((allowed - change.double()) / (allowed + eps)).clamp(min=-1.0)
 
 
 def threshold_order(

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import torch
 
@@ -115,156 +116,127 @@ class EpisodeState:
 
 
 @dataclass
-class StepPlan:
-    """One decoder forward as the patched layers run it (a prefill, or a decode step after pruning).
+class ForwardRecord:
+    """What one planned forward records while it runs; committed to ``EpisodeState`` when it completes.
 
-    For every layer ``i >= own_from``: ``kept[i]`` are the absolute positions of the
+    Kept apart from the plan: the plan says what the layers do, this is what they observed.
+    """
+
+    new_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # visual K/V per layer
+    entropy: dict[int, torch.Tensor] = field(default_factory=dict)  # layer -> mean text-row entropy
+    protect_attention: torch.Tensor | None = None  # (N,) text-to-vision at the protection layer
+    final_visual: torch.Tensor | None = None  # (1, N, D) last-layer output at visual positions
+    action_sum: torch.Tensor | None = None  # (N,) action-to-vision rows, summed
+    action_count: int = 0
+    ranker_rows: dict[str, torch.Tensor] = field(default_factory=dict)  # layer K-1 rows for the ranker
+    features: torch.Tensor | None = None  # (N, D) this step's projected visual tokens (jnd_threshold)
+    rope: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # id(rows) -> (cos, sin)
+
+
+@dataclass
+class DeferredSelection:
+    """A selection that reads this forward's layer K-1 attention, so it runs when layer K is reached."""
+
+    layer: int  # K: the first compressed layer
+    run: Callable[[StepPlan], None]  # fills the plan's compression (and the report)
+
+
+@dataclass
+class StepPlan:
+    """One decoder forward as the patched layers run it (a prefill, or a decode step on a ragged cache).
+
+    For every layer ``i >= first_layer``: ``kept[i]`` are the absolute positions of the
     hidden-state rows (the queries), ``reused[i]`` the visual indices whose K/V come from
-    the previous step (KV reuse), ``drop[i]`` (where the sequence shrinks) indexes, within
-    the previous layer's rows, those that stay, and ``mask[i]`` an explicit boolean mask
-    (queries x keys) where neither "causal over the rows" nor "attend to all" is right.
+    the previous step (KV reuse), ``keep_rows[i]`` (only where the sequence shrinks) indexes,
+    within the previous layer's rows, the rows that stay, and ``mask[i]`` an explicit boolean
+    mask (queries x keys) where neither "causal over the rows" nor "attend to all" is right.
     Pruned positions (``pruned``, from ``prune_layer`` on) have no K/V at all.
 
-    A prefill plan starts uncompressed; ``fill_reuse`` / ``fill_pruned`` set the compression,
-    either before the forward or, for rankers that read this forward's layer K-1 attention
-    (``rank_layer``), from ``on_compress`` when layer ``compress_at`` = K is reached.
+    A prefill plan starts uncompressed; a paradigm fills the compression (``paradigms``),
+    either before the forward or, for rankers that read this forward's layer K-1 attention,
+    from ``deferred`` when layer K is reached. What the forward observes goes to ``record``.
     """
 
     seq_len: int  # prefill: sequence length; decode: full layers' cache length after this step
     vis_start: int
     num_visual: int
-    own_from: int
+    first_layer: int  # layers before it run transformers' own forward
     last_layer: int
     causal: bool
-    attn_layer: int  # text-to-vision protection attention (KV reuse); -1: none
-    text_pos: torch.Tensor
-    cos: torch.Tensor
+    text_pos: torch.Tensor  # absolute positions of the text queries
+    cos: torch.Tensor  # RoPE at every position of this forward (used where the layer is given none)
     sin: torch.Tensor
     prefill: bool = True
     pruning: bool = False
+    protect_layer: int = -1  # text-to-vision protection attention recorded here (KV reuse); -1: none
     record_entropy: bool = False  # per-layer text-row entropy for VLA-Cache's schedule (KV reuse)
     entropy_from: int = 0  # ... from this layer on (layers the plugin runs only to record action rows: not)
-    rank_layer: int = -1  # layer whose last/text rows the attention rankers read; -1: none
-    record_prefill: bool = False  # at rank_layer also the mean over ALL query rows (vla_pruner)
+    ranker_layer: int = -1  # layer whose last/text rows the attention rankers read; -1: none
+    record_prefill_row: bool = False  # at ranker_layer also the mean over ALL query rows (vla_pruner)
     action_until: int = 0  # KV reuse: record the action queries' rows at layers < this (vla_pruner)
-    compress_at: int = -1  # layer at which ``on_compress`` fills the compression; -1: already filled
-    on_compress: Callable[[StepPlan], None] | None = None
-    action_pos: torch.Tensor | None = None  # rows of the action queries in a prefill
+    action_pos: torch.Tensor | None = None  # positions of the action queries in a prefill
     positions: torch.Tensor | None = None  # 0 .. seq_len-1
     kept: dict[int, torch.Tensor] = field(default_factory=dict)
     reused: dict[int, torch.Tensor] = field(default_factory=dict)
-    drop: dict[int, torch.Tensor] = field(default_factory=dict)
-    text_rows: dict[int, torch.Tensor] = field(default_factory=dict)
-    action_rows: dict[int, torch.Tensor] = field(default_factory=dict)  # rows recorded as action queries
-    rope: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # (cos, sin) at kept
+    keep_rows: dict[int, torch.Tensor] = field(default_factory=dict)
+    text_row_index: dict[int, torch.Tensor] = field(default_factory=dict)  # rows of the text queries
+    action_row_index: dict[int, torch.Tensor] = field(default_factory=dict)  # rows recorded as action queries
     mask: dict[int, torch.Tensor | None] = field(default_factory=dict)
     pruned: torch.Tensor | None = None  # visual indices removed from prune_layer on
     prune_layer: int = -1
-    prev_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
-    prev_final: torch.Tensor | None = None
-    # Filled while the forward runs, committed to EpisodeState when it completes.
-    new_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)
-    entropy: dict[int, torch.Tensor] = field(default_factory=dict)
-    attention: torch.Tensor | None = None
-    final_visual: torch.Tensor | None = None
-    action_sum: torch.Tensor | None = None
-    action_count: int = 0
-    rank_rows: dict[str, torch.Tensor] = field(default_factory=dict)
-    features: torch.Tensor | None = None  # (N, D) this step's projected visual tokens (jnd_threshold)
+    stale_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # previous step's
+    stale_final: torch.Tensor | None = None  # previous step's last-layer visual output
+    deferred: DeferredSelection | None = None
+    record: ForwardRecord = field(default_factory=ForwardRecord)
 
     @property
     def reusing(self) -> bool:
         return self.prefill and not self.pruning
 
     @classmethod
-    def prefill_plan(cls, *, num_layers: int, own_from: int, device: torch.device, **common) -> StepPlan:
-        """An uncompressed prefill plan (every layer from ``own_from`` runs the plugin's path)."""
-        plan = cls(own_from=own_from, last_layer=num_layers - 1, **common)
+    def prefill_plan(cls, *, num_layers: int, first_layer: int, device: torch.device, **inputs: Any) -> StepPlan:
+        """An uncompressed prefill plan skeleton; the paradigm fills its layers (``paradigms``)."""
+        plan = cls(first_layer=first_layer, last_layer=num_layers - 1, **inputs)
         plan.positions = torch.arange(plan.seq_len, device=device)
-        if plan.pruning:
-            plan.fill_pruned(plan.positions[:0], plan.prune_layer)
-        else:
-            plan.fill_reuse({})
         return plan
 
-    def fill_reuse(self, reuse_by_layer: dict[int, torch.Tensor]) -> None:
-        """KV reuse: kept/reused/drop per layer from the controlled layers' reuse sets.
+    def layer_rope(self, idx: int, position_embeddings: tuple[torch.Tensor, torch.Tensor] | None
+                   ) -> tuple[torch.Tensor, torch.Tensor]:
+        """RoPE (cos, sin) of layer ``idx``'s rows, from the ``position_embeddings`` the model passed
+        (transformers >= 4.48 computes them once per forward) or, where it passes none, the plan's.
 
-        ``reuse_by_layer`` maps controlled layer -> visual indices; each set contains the
-        previous one (they are prefixes of one order, ``selection.reuse_order``).
+        Both cover every position of the forward (a decode step: its own positions); in a prefill
+        the rows are ``kept[idx]``, so the full tables are gathered there (once per distinct row set).
         """
-        positions = self.positions
-        current = positions[:0]
-        kept = positions
-        rope, mask = (self.cos, self.sin), None
-        self.drop = {}
-        for i in range(self.own_from, self.last_layer + 1):
-            if i in reuse_by_layer and reuse_by_layer[i].numel() > current.numel():
-                current = torch.sort(reuse_by_layer[i].to(positions.device)).values  # prefixes of one order
-                gone = torch.zeros(self.seq_len, dtype=torch.bool, device=positions.device)
-                gone[current + self.vis_start] = True
-                self.drop[i] = torch.nonzero(~gone[kept]).flatten()
-                kept = positions[~gone]
-                rope = (self.cos[:, kept], self.sin[:, kept])
-                mask = positions[None, :] <= kept[:, None] if self.causal else None
-            self.kept[i] = kept
-            self.rope[i] = rope
-            self.mask[i] = mask
-            self.reused[i] = current
-            self.text_rows[i] = torch.searchsorted(kept, self.text_pos)
-            if i < self.action_until and self.action_pos is not None:
-                self.action_rows[i] = torch.searchsorted(kept, self.action_pos)
-
-    def fill_pruned(self, pruned: torch.Tensor, prune_layer: int) -> None:
-        """Budgeted pruning: ``pruned`` visual indices leave the sequence at ``prune_layer``.
-
-        Every layer runs the plugin's path (layers before ``prune_layer`` to record the
-        action-to-vision attention on the full grid). After the cut the rows are the kept
-        positions in order, so "causal over the rows" is the right mask and RoPE uses the
-        kept positions' own cos/sin.
-        """
-        positions = self.positions
-        self.pruned, self.prune_layer = torch.sort(pruned.to(positions.device)).values, prune_layer
-        gone = torch.zeros(self.seq_len, dtype=torch.bool, device=positions.device)
-        gone[self.pruned + self.vis_start] = True
-        kept_after = positions[~gone]
-        self.drop = {}
-        for i in range(self.own_from, self.last_layer + 1):
-            full = i < prune_layer or not self.pruned.numel()
-            kept = positions if full else kept_after
-            if i == prune_layer and not full:
-                self.drop[i] = kept_after
-            self.kept[i] = kept
-            self.rope[i] = (self.cos, self.sin) if full else (self.cos[:, kept], self.sin[:, kept])
-            self.mask[i] = None
-            self.reused[i] = self.pruned[:0]
-            if i < prune_layer:
-                self.text_rows[i] = self.text_pos
-                self.action_rows[i] = self.action_pos
+        cos, sin = position_embeddings if position_embeddings is not None else (self.cos, self.sin)
+        rows = self.kept[idx]
+        if not self.prefill or rows.numel() == cos.shape[-2]:
+            return cos, sin
+        key = id(rows)
+        if key not in self.record.rope:
+            self.record.rope[key] = (cos[:, rows], sin[:, rows])
+        return self.record.rope[key]
 
     @classmethod
-    def build_decode(
-        cls,
-        *,
-        context: DecodeContext,
-        positions: torch.Tensor,
-        num_layers: int,
-        **common,
-    ) -> StepPlan:
-        """A decode step on a pruned prefill's ragged cache; its queries are action queries."""
-        plan = cls(own_from=0, last_layer=num_layers - 1, prefill=False, pruning=True, **common)
+    def build_decode(cls, *, context: DecodeContext, positions: torch.Tensor, num_layers: int,
+                     **inputs: Any) -> StepPlan:
+        """A decode step on a ragged cache (layers >= ``context.prune_layer`` hold ``key_pos`` only).
+
+        Its queries are action queries: the layers before ``prune_layer`` record their rows.
+        """
+        plan = cls(first_layer=0, last_layer=num_layers - 1, prefill=False, pruning=True, **inputs)
         n = positions.numel()
         rows = torch.arange(n, device=positions.device)
         full_keys = torch.arange(context.total + n, device=positions.device)
         pruned_keys = torch.cat([context.key_pos.to(positions.device), positions])
         for i in range(num_layers):
             plan.kept[i] = positions
-            plan.rope[i] = (plan.cos, plan.sin)
             keys = full_keys if i < context.prune_layer else pruned_keys
             plan.mask[i] = keys[None, :] <= positions[:, None] if plan.causal and n > 1 else None
             if i < context.prune_layer:
-                plan.action_rows[i] = rows
+                plan.action_row_index[i] = rows
         return plan
 
     def tokens_per_layer(self, num_layers: int) -> list[int]:
-        return [self.seq_len if i < self.own_from else int(self.kept[i].numel()) for i in range(num_layers)]
+        """Rows each layer computes (the layers before ``first_layer``: the whole sequence)."""
+        return [self.seq_len if i < self.first_layer else int(self.kept[i].numel()) for i in range(num_layers)]

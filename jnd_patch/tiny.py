@@ -1,5 +1,8 @@
 """Tiny, randomly initialised stand-ins with the real models' layouts (tests, demo, benchmarks).
 
+Only test models and test inputs live here; OpenVLA's protocol facts (token ids, image
+normalisation, OFT's chunk constants) are in :mod:`jnd_patch.openvla`.
+
 ``TinyOpenVLA`` mirrors OpenVLA as loaded from the hub: ``vision_backbone`` (patch
 embedding to a 16x16 grid per image), ``projector`` and a ``LlamaForCausalLM`` at
 ``language_model``; the prefill is ``[BOS][256 visual][prompt]`` and ``predict_action``
@@ -11,6 +14,8 @@ head giving chunks of 8 actions. Random weights: their actions mean nothing.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,19 +24,29 @@ from torch import nn
 from transformers import LlamaConfig, LlamaForCausalLM
 
 from .hooks import compat
-from .layout import IMAGENET_MEAN, IMAGENET_STD
+from .openvla import (  # noqa: F401  (also re-exported: the old import path of tests and scripts)
+    ACTION_DIM,
+    ACTION_SLOTS,
+    ACTION_TOKEN_END,
+    EMPTY_TOKEN,
+    N_BINS,
+    NUM_ACTIONS_CHUNK,
+    PROPRIO_DIM,
+    STOP_INDEX,
+    VOCAB,
+    frames_to_images,
+    frames_to_pixel_values,
+    images_to_frames,
+    with_empty_token,
+)
 
-ACTION_DIM = 7
-VOCAB = 32064  # OpenVLA's padded Llama-2 vocabulary; action tokens are ids 31744..31999
-N_BINS = 256
-EMPTY_TOKEN = 29871  # appended after "Out:" by predict_action, as at training time
 
-
-def with_empty_token(input_ids: torch.Tensor) -> torch.Tensor:
-    """Append 29871 as ``predict_action`` does (unless it is already there)."""
-    if bool(torch.all(input_ids[:, -1] == EMPTY_TOKEN)):
-        return input_ids
-    return torch.cat([input_ids, torch.full_like(input_ids[:, :1], EMPTY_TOKEN)], dim=1)
+@contextmanager
+def _seeded(seed: int) -> Iterator[None]:
+    """Seed the CPU RNG for weight initialisation only: the caller's global RNG state is restored after."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(seed)
+        yield
 
 
 def tiny_llama_config(layers: int = 12, hidden: int = 64, heads: int = 4, kv_heads: int = 2,
@@ -91,12 +106,12 @@ class TinyOpenVLA(nn.Module):
 
     def __init__(self, config: LlamaConfig | None = None, vision_dim: int = 96, seed: int = 0) -> None:
         super().__init__()
-        torch.manual_seed(seed)
         config = config or tiny_llama_config()
         self.config = config
-        self.vision_backbone = TinyVisionBackbone(vision_dim)
-        self.projector = TinyProjector(vision_dim, config.hidden_size)
-        self.language_model = LlamaForCausalLM(config)
+        with _seeded(seed):
+            self.vision_backbone = TinyVisionBackbone(vision_dim)
+            self.projector = TinyProjector(vision_dim, config.hidden_size)
+            self.language_model = LlamaForCausalLM(config)
         self.bin_centers = np.linspace(-1, 1, N_BINS)
         self.bin_centers = (self.bin_centers[:-1] + self.bin_centers[1:]) / 2.0
         self.eval()
@@ -138,7 +153,7 @@ class TinyOpenVLA(nn.Module):
                        unnorm_key: str | None = None, **kwargs) -> np.ndarray:
         """Normalised actions in [-1, 1] (no dataset statistics for a random model)."""
         tokens, _ = self.predict_action_tokens(input_ids, pixel_values)
-        bins = np.clip(VOCAB - 64 - tokens.cpu().numpy() - 1, 0, N_BINS - 2)
+        bins = np.clip(ACTION_TOKEN_END - tokens.cpu().numpy() - 1, 0, N_BINS - 2)
         return self.bin_centers[bins]
 
 
@@ -147,24 +162,6 @@ def random_pixel_values(seed: int = 0, views: int = 1, size: int = 224) -> torch
     g = torch.Generator().manual_seed(seed)
     rgb = torch.rand(views, 3, size, size, generator=g)
     return frames_to_pixel_values(rgb)
-
-
-def frames_to_pixel_values(rgb: torch.Tensor) -> torch.Tensor:
-    """(views, 3, H, W) RGB in [0, 1] -> OpenVLA-normalised (1, 6*views, H, W)."""
-    mean = torch.tensor(IMAGENET_MEAN)[:, None, None]
-    std = torch.tensor(IMAGENET_STD)[:, None, None]
-    chans = [torch.cat([(v - mean) / std, (v - 0.5) / 0.5]) for v in rgb]
-    return torch.cat(chans)[None]
-
-
-def images_to_frames(images) -> torch.Tensor:
-    """uint8 images (views, H, W, 3) (array or list) -> (views, 3, H, W) float RGB in [0, 1]."""
-    return torch.from_numpy(np.ascontiguousarray(np.stack(list(images)))).permute(0, 3, 1, 2).float() / 255.0
-
-
-def frames_to_images(frames: torch.Tensor) -> np.ndarray:
-    """(views, 3, H, W) float RGB in [0, 1] -> uint8 images (views, H, W, 3)."""
-    return (frames.detach().float().cpu().clamp(0, 1).permute(0, 2, 3, 1).numpy() * 255).round().astype(np.uint8)
 
 
 def prompt_ids(n_text: int = 20, seed: int = 0) -> torch.Tensor:
@@ -191,10 +188,6 @@ def moving_object_frames(steps: int, seed: int = 0, speed: int = 6) -> list[torc
 
 
 # ---- OpenVLA-OFT ------------------------------------------------------------------------
-NUM_ACTIONS_CHUNK = 8  # OFT's LIBERO constants (prismatic.vla.constants); the layout reads them from here
-PROPRIO_DIM = 8  # eef position (3) + axis-angle (3) + gripper qpos (2)
-ACTION_SLOTS = NUM_ACTIONS_CHUNK * ACTION_DIM
-STOP_INDEX = 2  # </s>, appended after the action slots (seen at training time)
 
 
 class TinyProprioProjector(nn.Module):
@@ -268,14 +261,14 @@ class TinyOFT(nn.Module):
 
     def __init__(self, config: LlamaConfig | None = None, vision_dim: int = 96, seed: int = 0) -> None:
         super().__init__()
-        torch.manual_seed(seed)
         config = config or tiny_llama_config()
         self.config = config
-        self.vision_backbone = TinyVisionBackbone(vision_dim, num_images=2)
-        self.projector = TinyProjector(vision_dim, config.hidden_size)
-        self.language_model = LlamaForCausalLM(config)
-        self.proprio_projector = TinyProprioProjector(config.hidden_size)
-        self.action_head = TinyL1RegressionActionHead(config.hidden_size, config.hidden_size)
+        with _seeded(seed):
+            self.vision_backbone = TinyVisionBackbone(vision_dim, num_images=2)
+            self.projector = TinyProjector(vision_dim, config.hidden_size)
+            self.language_model = LlamaForCausalLM(config)
+            self.proprio_projector = TinyProprioProjector(config.hidden_size)
+            self.action_head = TinyL1RegressionActionHead(config.hidden_size, config.hidden_size)
         self.eval()
 
     @property

@@ -48,3 +48,38 @@ def eager_vla(vla) -> TinyOpenVLA:
     ref = TinyOpenVLA(config=tiny_llama_config(attn="eager"), seed=0)
     ref.load_state_dict(vla.state_dict())
     return ref
+
+
+# ---- the OFT-shaped model (two views, bidirectional, parallel action slots) ---------------------------
+
+
+@pytest.fixture(scope="session")
+def oft_model():
+    from jnd_patch.tiny import TinyOFT
+
+    return TinyOFT(seed=0)
+
+
+@pytest.fixture(scope="session")
+def eager_oft(oft_model):
+    from jnd_patch.tiny import TinyOFT
+
+    ref = TinyOFT(config=tiny_llama_config(attn="eager"), seed=0)
+    ref.load_state_dict(oft_model.state_dict())
+    return ref
+
+
+@pytest.fixture(scope="session")
+def oft_estimators() -> dict[int, JNDEstimator]:
+    """OFT estimators by the number of views they score (2: both; 1: ``compress_views=(0,)``)."""
+    torch.manual_seed(2)
+    return {views: JNDEstimator(EstimatorConfig(dim=64, views=views, reduction=8, backbone="openvla_oft")).eval()
+            for views in (2, 1)}
+
+
+@pytest.fixture(scope="session")
+def oft_inputs():
+    """(prompt ids, two-view pixel_values of two frames, proprio)."""
+    from jnd_patch.tiny import random_proprio
+
+    return prompt_ids(12, seed=1), [random_pixel_values(seed, views=2) for seed in range(2)], random_proprio(0)

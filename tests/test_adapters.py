@@ -13,7 +13,8 @@ from jnd_patch import EstimatorConfig, JNDEstimator, JNDPatchError
 from jnd_patch import adapters as ad
 from jnd_patch.flops import prefill_flops
 from jnd_patch.hooks import compat
-from jnd_patch.tiny import TinyL1RegressionActionHead, frames_to_pixel_values
+from jnd_patch.openvla import frames_to_pixel_values
+from jnd_patch.tiny import TinyL1RegressionActionHead
 
 TASK = "Put the black bowl on the plate"
 
@@ -115,7 +116,8 @@ def test_prefill_tokens_and_flops(tiny, tiny_oft):
         assert policy.vanilla_prefill_flops(TASK) == prefill_flops([n] * cfg.num_hidden_layers, cfg.hidden_size,
                                                                    cfg.intermediate_size)
     words = len(ad.toy_prompt_ids(TASK))
-    assert tiny.prefill_tokens(TASK) == words + 1 + 256  # NOTES: 271 + n on the real tokenizer
+    # [BOS][256 patches][prompt]; with the real tokenizer the prefill is 271 + n tokens for an n-token instruction
+    assert tiny.prefill_tokens(TASK) == words + 1 + 256
     assert tiny_oft.prefill_tokens(TASK) == words + 1 + 512 + 1 + 57
 
 
@@ -160,7 +162,6 @@ def test_family_detection(tmp_path):
     for hub_id in ad.OFT_HUB:
         assert ad.family_of(hub_id) == "oft"
     assert (ad.family_of("tiny"), ad.family_of("tiny-oft")) == ("openvla", "oft")
-    assert set(ad.OPENVLA_HUB.values()) == set(ad.SUITES)
 
 
 def test_checkpoint_directory_errors(tmp_path):

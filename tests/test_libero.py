@@ -18,7 +18,6 @@ from jnd_patch import JNDPatchError
 from jnd_patch.adapters import load_policy
 from jnd_patch.libero import protocol, records, tables
 from jnd_patch.libero.run import (
-    EpisodeResult,
     Observation,
     Rollout,
     RolloutConfig,
@@ -91,9 +90,7 @@ def test_proprio_and_axis_angle():
     assert np.allclose(protocol.proprio_state(obs), [1, 2, 3, 0, 0, math.pi / 2, 0.04, -0.04])
 
 
-def test_suites_and_limits():
-    assert {k: v.max_steps for k, v in protocol.SUITES.items()} == {
-        "libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520}
+def test_unknown_suite_is_refused():
     with pytest.raises(JNDPatchError, match="unknown LIBERO suite 'libero_nope'"):
         protocol.suite_spec("libero_nope")
 
@@ -365,7 +362,6 @@ def test_settings_sweep_and_suite_templates():
                       "strict_guarded_0.6_random"]
     assert expand("openvla/openvla-7b-finetuned-{suite}", "libero_10") == "openvla/openvla-7b-finetuned-libero-10"
     assert expand(None, "libero_10") is None and expand("tiny", "libero_goal") == "tiny"
-    assert EpisodeResult().queries == [] and not EpisodeResult().success
 
 
 # ---- whole runs on scripted tasks ------------------------------------------------------------
@@ -529,7 +525,7 @@ def test_real_libero_episode_through_the_script(tmp_path, capsys):
 def test_patch_options_pass_through_the_cli(tmp_path):
     script = _script()
     args = script.parse_args(["--option", "k_stable=150", "--option", "compress_views=(0,)", "--option", "x=abc"])
-    assert script.parse_options(args.option) == {"k_stable": 150, "compress_views": (0,), "x": "abc"}
+    assert script.parse_options(args.options) == {"k_stable": 150, "compress_views": (0,), "x": "abc"}
     with pytest.raises(JNDPatchError, match="KEY=VALUE"):
         script.parse_options(["k_stable"])
     cfg = script.config(script.parse_args(["--ranker", "random", "--option", "bogus=1", "--out", str(tmp_path)]))

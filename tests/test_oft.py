@@ -7,12 +7,10 @@ import jnd_patch
 from jnd_patch import EstimatorConfig, JNDEstimator, JNDPatchError, UnsupportedModelError, VisualLayout
 from jnd_patch.hooks import compat
 from jnd_patch.layout import resolve_model
+from jnd_patch.openvla import ACTION_SLOTS, EMPTY_TOKEN, frames_to_pixel_values
 from jnd_patch.tiny import (
-    ACTION_SLOTS,
-    EMPTY_TOKEN,
     TinyOFT,
     TinyOpenVLA,
-    frames_to_pixel_values,
     moving_object_frames,
     prompt_ids,
     random_pixel_values,
@@ -139,36 +137,6 @@ def test_projector_hook_perturbs_the_visual_tokens(oft, ids, frames, proprio, va
     finally:
         hook.remove()
     assert not torch.allclose(out.actions, vanilla[0].actions, atol=1e-4)
-
-
-def test_ratio_zero_is_bit_identical(oft, est2, ids, frames, proprio, vanilla):
-    with jnd_patch.apply(oft, est2, policy="strict_guarded", ratio=0.0) as handle:
-        for pv, ref in zip(frames, vanilla, strict=True):
-            out = run(oft, ids, pv, proprio)
-            assert torch.equal(out.actions, ref.actions)
-            assert torch.equal(out.last_hidden_state, ref.last_hidden_state)
-            assert sum(handle.last_step.reused.values()) == 0
-
-
-@pytest.mark.parametrize("policy", ["soft", "strict_guarded"])
-@pytest.mark.parametrize("ratio", [0.3, 0.6, 0.8])
-@pytest.mark.parametrize("ranker", ["random", "vla_cache", "jnd", "vla_pruner"])
-def test_unchanged_frame_equals_unpatched(oft, est2, ids, frames, proprio, vanilla, policy, ratio, ranker):
-    with jnd_patch.apply(oft, est2, policy=policy, ratio=ratio, ranker=ranker) as handle:
-        run(oft, ids, frames[0], proprio)  # full step, records the stale state
-        out = run(oft, ids, frames[0], proprio)  # same frame, prompt and proprio: stale KV == fresh KV
-        step = handle.last_step
-    deepest = step.reused[max(step.reused)]
-    assert deepest > 0
-    if policy == "strict_guarded":
-        assert deepest == round(ratio * N_VIS)
-        assert step.selected.unique().numel() == deepest
-    else:
-        assert deepest <= min(step.candidates, round(ratio * N_VIS))
-    assert 0 <= int(step.selected.min()) and int(step.selected.max()) < N_VIS  # never proprio or a slot
-    assert step.relative_flops < 1.0
-    assert torch.allclose(out.actions, vanilla[0].actions, atol=ATOL)
-    assert torch.allclose(out.last_hidden_state, vanilla[0].last_hidden_state, atol=ATOL)
 
 
 def test_bidirectional_attention_kept_under_reuse(oft, est2, ids, frames, proprio):

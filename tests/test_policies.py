@@ -52,7 +52,7 @@ def demo_dir(tmp_path: Path) -> Path:
 
 
 def test_demo_file_has_libero_layout_and_round_trips(demo_dir: Path, tmp_path: Path) -> None:
-    from jnd_patch.estimators.data import convert_libero_hdf5, read_shard
+    from jnd_patch.training.data import convert_libero_hdf5, read_shard
 
     path = demos.demo_file(demo_dir, TASK.name)
     with h5py.File(path) as f:
@@ -169,7 +169,7 @@ def test_shipped_checkpoint_loads_and_patches_exactly(name: str) -> None:
 # ---- the scripted expert in the real simulator ---------------------------------------------
 def test_expert_records_a_successful_demo_and_resumes(tmp_path: Path) -> None:
     pytest.importorskip("libero")
-    from jnd_patch.estimators.data import read_libero_hdf5
+    from jnd_patch.training.data import read_libero_hdf5
 
     s = demos.collect_demos("libero_object", [0], 1, tmp_path, res=64, noise=0.1, workers=1, progress=False)
     assert s["recorded"] == 1 and s["failed"] == 0, s

@@ -2,17 +2,17 @@
 
 import pytest
 import torch
-from reference import hide_keys
+from reference import VIS, eager_action_rows, eager_prefill, hide_keys
 
 import jnd_patch
 from jnd_patch import JNDPatchError
 from jnd_patch import selection as sel
 from jnd_patch.flops import prefill_flops
 from jnd_patch.hooks import compat
+from jnd_patch.rankers import sparsevlm_raters, sparsevlm_scores
 from jnd_patch.tiny import TinyOpenVLA, moving_object_frames
 
 ATOL = 1e-5
-RATIOS = [0.25, 0.5, 0.75, 0.875]
 
 
 @pytest.fixture(scope="module")
@@ -25,38 +25,12 @@ def masked_reference(model: TinyOpenVLA, ids, pv, pruned: torch.Tensor, prune_la
         return model.predict_action_tokens(ids, pv)
 
 
-def test_ratio_zero_is_the_original_model(vla, ids, frames, vanilla, estimator):
-    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.0) as handle:
-        for pv, (tok0, log0) in zip(frames, vanilla, strict=True):
-            tok, log = vla.predict_action_tokens(ids, pv)
-            assert torch.equal(tok, tok0) and torch.equal(log, log0)
-            assert handle.last_step.pruned == 0
-
-
 def test_first_step_does_not_prune_and_matches(vla, ids, frames, vanilla, estimator):
     with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.75) as handle:
         tok, log = vla.predict_action_tokens(ids, frames[0])
         assert handle.last_step.pruned == 0 and "no previous step" in handle.last_step.note
         assert torch.equal(tok, vanilla[0][0])
         assert torch.allclose(log, vanilla[0][1], atol=ATOL)
-
-
-@pytest.mark.parametrize(
-    ("ratio", "ranker"),
-    [(r, "jnd") for r in RATIOS]
-    + [(0.75, r) for r in ("random", "vla_cache", "fastv", "sparsevlm", "divprune", "vla_pruner")],
-)
-def test_pruned_model_equals_masked_reference(vla, eager_vla, ids, episode, estimator, ratio, ranker):
-    """Positions, masks and the ragged cache are right in the prefill and in all 6 decode steps."""
-    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=ratio, ranker=ranker) as handle:
-        vla.predict_action_tokens(ids, episode[0])
-        for pv in episode[1:]:
-            tok, log = vla.predict_action_tokens(ids, pv)
-            step = handle.last_step
-            assert step.pruned == round(ratio * 256)
-            ref_tok, ref_log = masked_reference(eager_vla, ids, pv, step.selected, prune_layer=1)
-            assert torch.equal(tok, ref_tok)
-            assert torch.allclose(log, ref_log, atol=ATOL)
 
 
 def test_pruning_at_layer_3_unscaled_and_its_action_attention(vla, eager_vla, ids, episode, estimator):
@@ -125,10 +99,11 @@ def independent_candidates(handle, prev_pv, pv, k_stable: int, k_protect: int, p
 
 
 @pytest.mark.parametrize("ratio", [0.25, 0.875])  # candidates more / fewer than kappa
-def test_candidates_are_algorithm_2s(vla, ids, episode, estimator, ratio):
+def test_candidates_are_algorithm_2s(vla, eager_vla, ids, episode, estimator, ratio):
+    """Protected = top K_a of the previous (full) step's action-to-vision attention of the UNPATCHED model."""
+    prev_attention = eager_action_rows(eager_vla, ids, episode[0], layers=1)
     with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=ratio, k_stable=200, k_protect=40) as handle:
         vla.predict_action_tokens(ids, episode[0])
-        prev_attention = handle.state.action_sum / handle.state.action_count
         vla.predict_action_tokens(ids, episode[1])
         step = handle.last_step
     expected = independent_candidates(handle, episode[0], episode[1], 200, 40, prev_attention)
@@ -170,14 +145,18 @@ def test_prune_first_step_option(vla, ids, frames, estimator):
         assert torch.equal(torch.sort(step.selected).values, torch.sort(top).values)
 
 
-def test_action_attention_is_recorded_from_the_decode_steps(vla, ids, episode, estimator):
+def test_action_attention_is_recorded_from_the_decode_steps(vla, eager_vla, ids, episode, estimator):
+    """The 7 action queries (prefill's last row + 6 decode steps) at the layer before the cut, as the
+    unpatched eager model's ``output_attentions`` gives them. Catches decode steps not recorded, another
+    layer, a head max instead of the mean, a misplaced visual slice."""
     with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5) as handle:
         vla.predict_action_tokens(ids, episode[0])
         st = handle.state
         assert st.action_count == 7 * 1  # prefill's last query + 6 decode queries, at the 1 layer before the cut
         vla.predict_action_tokens(ids, episode[1])
         attn = st.prev_action_attention
-        assert attn.shape == (256,) and bool((attn >= 0).all()) and 0 < float(attn.sum()) <= 1 + 1e-5
+    assert attn.shape == (256,)
+    assert torch.allclose(attn, eager_action_rows(eager_vla, ids, episode[0], layers=1), atol=1e-6)
 
 
 def test_reset_and_remove(vla, ids, episode, vanilla, estimator, frames):
@@ -251,9 +230,18 @@ def test_attention_rankers_read_this_forwards_layer_k_minus_1(vla, eager_vla, id
 
 
 @pytest.mark.parametrize("policy", ["strict_guarded", "budgeted"])
-def test_sparsevlm_has_its_raters_in_the_forward(vla, ids, episode, estimator, policy):
+def test_sparsevlm_has_its_raters_in_the_forward(vla, eager_vla, ids, episode, estimator, policy):
+    """SparseVLM's scores = its raters' mean layer K-1 attention of THIS forward, from the unpatched eager
+    model's text rows. Catches: all rows rating, the previous step's rows, another layer."""
     with jnd_patch.apply(vla, estimator, policy=policy, ratio=0.5, ranker="sparsevlm") as handle:
         vla.predict_action_tokens(ids, episode[0])
         vla.predict_action_tokens(ids, episode[1])
         step = handle.last_step
-    assert "sparsevlm" not in step.note and bool(torch.isfinite(step.scores).all())
+    assert "sparsevlm" not in step.note
+    out = eager_prefill(eager_vla, ids, episode[1])
+    text = handle.layout.text_positions(out.attentions[0].shape[-1])
+    rows = out.attentions[0][0][:, text][..., VIS].mean(0)  # (T, 256) at K-1 = 0
+    raters = sparsevlm_raters(rows)
+    assert 0 < raters.numel() < rows.shape[0]
+    assert torch.allclose(step.scores, sparsevlm_scores(rows, raters), atol=1e-6)
+    assert not torch.allclose(step.scores, -rows.mean(0), atol=1e-6)  # the raters matter

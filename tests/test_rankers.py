@@ -3,10 +3,12 @@ import math
 import pytest
 import torch
 
+import jnd_patch
 from jnd_patch import selection as sel
 from jnd_patch.errors import JNDPatchError
 from jnd_patch.rankers import (
     RANKERS,
+    Ranker,
     RankInputs,
     check_ranker,
     cosine_distance,
@@ -243,14 +245,69 @@ def test_every_ranker_soft_uses_candidates_only(ranked):
     assert order.tolist() == sel.top_indices(scores, x.budget, among=candidates).tolist()
 
 
-def test_every_ranker_budgeted_rule_exact_and_candidates_first(ranked):
-    # budgeted pruning: TopK of the candidates, then filled from the rest by the same score
+def test_every_ranker_budgeted_rule_is_prune_order(ranked):
+    """Budgeted pruning (``prune_order``): exactly kappa, the TopK candidates by score first, then the
+    best-scoring others; never a blocked position. Catches prune_order falling short (soft) or filling
+    from anything but the score."""
     _, scores, candidates, _ = ranked
+    blocked = torch.arange(240, 256)  # e.g. a view that is not compressed
     for kappa in (64, 128, 192, 224):
-        order, n_safe = sel.reuse_order(scores, candidates, kappa, "strict_guarded", candidates[:0])
-        assert order.numel() == kappa and len(set(order.tolist())) == kappa
-        assert n_safe == min(kappa, candidates.numel())
-        assert set(order[:n_safe].tolist()) <= set(candidates.tolist())
+        pruned, n_safe = sel.prune_order(scores, candidates, kappa, blocked)
+        assert pruned.numel() == kappa and len(set(pruned.tolist())) == kappa
+        assert not set(pruned.tolist()) & set(blocked.tolist())
+        safe = sel.set_difference(candidates, blocked)
+        assert n_safe == min(kappa, safe.numel())
+        assert pruned[:n_safe].tolist() == sel.top_indices(scores, n_safe, among=safe).tolist()
+        rest = torch.ones(N, dtype=torch.bool)
+        rest[pruned] = False
+        rest[blocked] = False
+        if n_safe < kappa:
+            assert scores[pruned[n_safe:]].min() >= scores[rest].max()
+
+
+@pytest.mark.parametrize("kind", ["rel", "abs"])
+def test_the_jnd_ranker_is_the_estimators_score(estimator, kind):
+    """Catches rel and abs swapped (they order the tokens differently)."""
+    x = _inputs(N, estimator=estimator)
+    x.score_kind = kind
+    expected = estimator.scores(x.features[None], kind=kind)[0]
+    assert torch.allclose(rank("jnd", x), expected)
+    other = estimator.scores(x.features[None], kind="abs" if kind == "rel" else "rel")[0]
+    assert _full_order(expected) != _full_order(other)
+
+
+@pytest.mark.parametrize(("policy", "kind"), [("strict_guarded", "rel"), ("soft", "rel"), ("budgeted", "abs")])
+def test_the_patch_ranks_by_its_paradigms_score(vla, ids, frames, estimator, policy, kind):
+    """KV reuse ranks by the estimator's ``rel`` score, pruning by ``abs``, of the decoder's visual tokens."""
+    with jnd_patch.apply(vla, estimator, policy=policy, ratio=0.5) as handle:
+        vla.predict_action_tokens(ids, frames[0])
+        vla.predict_action_tokens(ids, frames[0])
+        step = handle.last_step
+    with torch.no_grad():
+        features = vla.embed(torch.cat([ids, torch.full_like(ids[:, :1], 29871)], dim=1), frames[0])[0, 1:257]
+        expected = estimator.scores(features[None], kind=kind)[0]
+    assert torch.allclose(step.scores, expected, atol=1e-6)
+
+
+class _LastFirst(Ranker):
+    """A user's own ranker: compress the highest indices first."""
+
+    name = "last_first"
+
+    def score(self, inputs: RankInputs) -> torch.Tensor:
+        return torch.arange(inputs.features.shape[0], dtype=torch.float32)
+
+
+def test_apply_takes_a_users_ranker_instance(vla, ids, frames):
+    """No registration, no estimator: its scores decide the order; the report names it."""
+    with jnd_patch.apply(vla, None, policy="budgeted", ratio=0.25, ranker=_LastFirst(),
+                         prune_first_step=True) as handle:
+        vla.predict_action_tokens(ids, frames[0])
+        step = handle.last_step
+    assert step.ranker == "last_first" and torch.equal(step.selected, torch.arange(255, 191, -1))
+    assert "last_first" not in RANKERS
+    with pytest.raises(JNDPatchError, match="ranker must be a str"):
+        jnd_patch.apply(vla, None, ranker=object())
 
 
 def test_ranker_scores_are_deterministic(ranked):

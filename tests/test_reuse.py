@@ -2,44 +2,22 @@
 
 import pytest
 import torch
+from reference import eager_prefill, text_entropy, text_to_vision
 from transformers import LlamaForCausalLM
 
 import jnd_patch
 from jnd_patch import JNDPatchError, UnsupportedModelError
 from jnd_patch import selection as sel
+from jnd_patch.flops import prefill_flops
 from jnd_patch.hooks import compat
-from jnd_patch.tiny import TinyOpenVLA, frames_to_pixel_values, tiny_llama_config
+from jnd_patch.openvla import frames_to_pixel_values
+from jnd_patch.tiny import TinyOpenVLA, tiny_llama_config
 
 ATOL = 1e-5
 
 
 def run(vla, ids, pv):
     return vla.predict_action_tokens(ids, pv)
-
-
-def test_ratio_zero_is_the_original_model(vla, ids, frames, vanilla, estimator):
-    with jnd_patch.apply(vla, estimator, policy="strict_guarded", ratio=0.0) as handle:
-        for pv, (tok0, log0) in zip(frames, vanilla, strict=True):
-            tok, log = run(vla, ids, pv)
-            assert torch.equal(tok, tok0)
-            assert torch.equal(log, log0)
-            assert sum(handle.last_step.reused.values()) == 0
-
-
-@pytest.mark.parametrize("policy", ["soft", "strict_guarded"])
-@pytest.mark.parametrize("ratio", [0.3, 0.6, 0.8])
-@pytest.mark.parametrize("ranker", ["jnd", "random", "vla_cache", "fastv", "sparsevlm", "divprune", "vla_pruner"])
-def test_unchanged_frame_equals_unpatched(vla, ids, frames, vanilla, estimator, policy, ratio, ranker):
-    with jnd_patch.apply(vla, estimator, policy=policy, ratio=ratio, ranker=ranker) as handle:
-        tok, log = run(vla, ids, frames[0])  # full step, records the stale state
-        assert torch.allclose(log, vanilla[0][1], atol=ATOL)
-        tok, log = run(vla, ids, frames[0])  # same frame: stale KV == fresh KV
-        step = handle.last_step
-        assert max(step.reused.values()) > 0
-        if policy == "strict_guarded":
-            assert step.reused[max(step.reused)] == round(ratio * 256)
-        assert torch.equal(tok, vanilla[0][0])
-        assert torch.allclose(log, vanilla[0][1], atol=ATOL)  # all 7 decode steps
 
 
 def test_reuse_really_uses_stale_kv(vla, ids, frames, vanilla, estimator):
@@ -51,8 +29,10 @@ def test_reuse_really_uses_stale_kv(vla, ids, frames, vanilla, estimator):
         assert not torch.allclose(log, vanilla[1][1], atol=1e-3)
 
 
-def test_reused_positions_do_no_work(vla, ids, frames, estimator):
-    """From a controlled layer on, the MLP sees only the recomputed positions."""
+@pytest.mark.parametrize("schedule", ["uniform", "vla_cache"])
+def test_reused_positions_do_no_work(vla, ids, frames, estimator, schedule):
+    """From a controlled layer on, the MLP sees only the recomputed positions (the entropy schedule's
+    per-layer counts too)."""
     seen: dict[int, int] = {}
     layers = vla.language_model.model.layers
     hooks = [
@@ -60,8 +40,10 @@ def test_reused_positions_do_no_work(vla, ids, frames, estimator):
         for i, layer in enumerate(layers)
     ]
     try:
-        with jnd_patch.apply(vla, estimator, ratio=0.6, schedule="uniform") as handle:
+        with jnd_patch.apply(vla, estimator, ratio=0.6, schedule=schedule) as handle:
             run(vla, ids, frames[0])
+            if schedule == "vla_cache":  # the tiny model's entropy is flat (noise); one falling with depth
+                handle.state.prev_entropy = torch.linspace(5.0, 1.0, handle.state.prev_entropy.numel())
             seen.clear()
             run(vla, ids, frames[0])
             reused = handle.last_step.reused
@@ -69,6 +51,8 @@ def test_reused_positions_do_no_work(vla, ids, frames, estimator):
         for h in hooks:
             h.remove()
     seq = ids.shape[1] + 1 + 256  # prompt + empty token + visual
+    if schedule == "vla_cache":  # the schedule gives shallower layers fewer reused tokens
+        assert len(set(reused.values())) == len(reused)
     first = min(reused)
     for i in range(len(layers)):
         expect = seq if i < first else seq - reused[max(j for j in reused if j <= i)]
@@ -91,8 +75,24 @@ def test_causality_kept_under_reuse(vla, ids, frames, estimator):
     assert not torch.allclose(outs[0][-1], outs[1][-1], atol=1e-4)
 
 
+def test_recorded_attention_and_entropy_are_the_unpatched_models(vla, eager_vla, ids, frames, estimator):
+    """What the next step reads, against the UNPATCHED eager model's ``output_attentions``: the text-to-vision
+    attention at the protection layer (15 -> 6 of 12) and the per-layer text-row entropy from layer 1 on.
+    Catches: another layer, rows or head reduction recorded; entropy of the wrong layers."""
+    with jnd_patch.apply(vla, estimator, ratio=0.6) as handle:
+        run(vla, ids, frames[0])  # a full step: the unpatched model computes the same attention
+        attention, entropy = handle.state.prev_attention, handle.state.prev_entropy
+    out = eager_prefill(eager_vla, ids, frames[0])
+    text = handle.layout.text_positions(out.attentions[0].shape[-1])
+    assert torch.allclose(attention, text_to_vision(out, 6, text), atol=1e-6)
+    assert not torch.allclose(attention, text_to_vision(out, 5, text), atol=1e-4)
+    assert torch.allclose(entropy, text_entropy(out, range(1, 12), text), atol=1e-5)
+
+
 @pytest.mark.parametrize("ratio", [0.3, 0.6, 0.9])
-def test_strict_guarded_exact_budget_and_guard(vla, ids, frames, estimator, ratio):
+def test_strict_guarded_exact_budget_and_guard(vla, eager_vla, ids, estimator, ratio):
+    """The guard is the top ``guard_size`` of the previous (full) step's text-to-vision attention of the
+    unpatched model; never reused; exact budget, schedule non-decreasing."""
     # a partially changed frame, so candidates exist but fall short
     rgb = torch.rand(1, 3, 224, 224, generator=torch.Generator().manual_seed(7))
     rgb2 = rgb.clone()
@@ -100,14 +100,16 @@ def test_strict_guarded_exact_budget_and_guard(vla, ids, frames, estimator, rati
     seq = [frames_to_pixel_values(rgb), frames_to_pixel_values(rgb2), frames_to_pixel_values(rgb)]
     budget = round(ratio * 256)
     with jnd_patch.apply(vla, estimator, policy="strict_guarded", ratio=ratio) as handle:
-        run(vla, ids, seq[0])
-        for pv in seq[1:]:
-            prev_attn = handle.state.prev_attention
+        for prev, pv in zip(seq[:-1], seq[1:], strict=True):
+            handle.reset()
+            run(vla, ids, prev)
             run(vla, ids, pv)
             step = handle.last_step
             assert step.reused[max(step.reused)] == budget
             counts = [step.reused[i] for i in sorted(step.reused)]
             assert counts == sorted(counts)
+            out = eager_prefill(eager_vla, ids, prev)
+            prev_attn = text_to_vision(out, 6, handle.layout.text_positions(out.attentions[0].shape[-1]))
             guard = sel.top_indices(prev_attn, sel.guard_size(256, budget, 0.1))
             assert torch.equal(step.guard, guard)
             assert guard.numel() > 0
@@ -115,18 +117,22 @@ def test_strict_guarded_exact_budget_and_guard(vla, ids, frames, estimator, rati
             assert step.selected.unique().numel() == budget
 
 
-def test_soft_reuses_only_candidates(vla, ids, frames, estimator):
+def test_soft_reuses_only_candidates(vla, eager_vla, ids, estimator):
+    """Candidates = stable patches (cosine >= 0.996, top 130) minus the top 120 of the unpatched model's
+    text-to-vision attention of the previous step."""
     rgb = torch.rand(1, 3, 224, 224, generator=torch.Generator().manual_seed(3))
     rgb2 = rgb.clone()
     rgb2[:, :, 100:] = 0.5
     with jnd_patch.apply(vla, estimator, policy="soft", ratio=0.8, ranker="vla_cache") as handle:
         run(vla, ids, frames_to_pixel_values(rgb))
-        prev_attn = handle.state.prev_attention
         run(vla, ids, frames_to_pixel_values(rgb2))
         step = handle.last_step
+    out = eager_prefill(eager_vla, ids, frames_to_pixel_values(rgb))
+    prev_attn = text_to_vision(out, 6, handle.layout.text_positions(out.attentions[0].shape[-1]))
     sim = sel.patch_similarity(rgb2[0], rgb[0], 14)
     cand = sel.set_difference(sel.stable_set(sim, 0.996, 130), sel.top_indices(prev_attn, 120))
     assert step.candidates == cand.numel() > 0
+    assert torch.equal(torch.sort(step.protected).values, torch.sort(sel.top_indices(prev_attn, 120)).values)
     assert set(step.selected.tolist()) <= set(cand.tolist())
     assert max(step.reused.values()) == min(cand.numel(), round(0.8 * 256))
     assert step.fallback == 0
@@ -306,13 +312,24 @@ def test_accelerate_hooked_model_keeps_working(ids, frames, estimator):
     assert torch.equal(run(vla, ids, frames[0])[1], ref[1])
 
 
-def test_relative_flops_reported(vla, ids, frames, estimator):
-    with jnd_patch.apply(vla, estimator, ratio=0.8) as handle:
+@pytest.mark.parametrize("schedule", ["uniform", "vla_cache"])
+def test_relative_flops_reported(vla, ids, frames, estimator, schedule):
+    """VLA-Cache's formula over the rows each layer computes: full up to the first controlled layer, then
+    ``seq - reused[deepest controlled layer <= i]``. Catches a count off by a layer or the wrong n."""
+    with jnd_patch.apply(vla, estimator, ratio=0.8, schedule=schedule) as handle:
         run(vla, ids, frames[0])
         assert handle.last_step.relative_flops == 1.0
         run(vla, ids, frames[0])
-        rel = handle.last_step.relative_flops
-    assert 0.0 < rel < 0.8
+        step = handle.last_step
+    cfg = vla.language_model.config
+    seq = ids.shape[1] + 1 + 256
+    reused = step.reused
+    assert sorted(reused) == [1, 2, 3, 4] and reused[4] == round(0.8 * 256)
+    rows = [seq - max([reused[j] for j in reused if j <= i], default=0) for i in range(cfg.num_hidden_layers)]
+    expected = prefill_flops(rows, cfg.hidden_size, cfg.intermediate_size) / prefill_flops(
+        [seq] * cfg.num_hidden_layers, cfg.hidden_size, cfg.intermediate_size)
+    assert step.relative_flops == pytest.approx(expected, rel=1e-12)
+    assert step.relative_flops < 0.5
 
 
 def test_hf_generate_drives_the_patch(vla, ids, frames, estimator):

@@ -4,6 +4,7 @@
 import numpy as np
 import pytest
 import torch
+from reference import eager_prefill, text_to_vision
 
 import jnd_patch
 from jnd_patch import EstimatorConfig, JNDEstimator, SettingsError
@@ -12,6 +13,11 @@ from jnd_patch.libero import tables
 from jnd_patch.tiny import TinyOFT, moving_object_frames, prompt_ids, random_pixel_values, random_proprio
 
 ATOL = 1e-5
+
+
+def vla_text_positions(out) -> torch.Tensor:
+    """TinyOpenVLA's text queries: every position after the visual block."""
+    return torch.arange(257, out.attentions[0].shape[-1])
 EMPTY = torch.tensor([], dtype=torch.long)
 
 
@@ -43,6 +49,17 @@ def test_margin_scales_the_tolerance():
     assert sel.threshold_order(change[:1], torch.tensor([10.0]), 0.5, EMPTY)[0].tolist() == [0]  # exactly at
     with pytest.raises(ValueError, match="margin must be a finite number > 0"):
         sel.threshold_order(change, tol, 0.0, EMPTY)
+
+
+def test_a_large_margin_keeps_the_order_of_change_over_tolerance():
+    # catches: the slack computed in float32, where 1 - c / (a*T) rounds neighbours into ties at a
+    # cap-only margin and the cap then cuts by index
+    g = torch.Generator().manual_seed(0)
+    change, tol = torch.rand(256, generator=g) + 0.5, torch.rand(256, generator=g) + 0.5
+    expected = torch.argsort(change / tol)[:100].tolist()
+    for margin in (100.0, 1e6):
+        order, n_below = sel.threshold_order(change, tol, margin, EMPTY, cap=100)
+        assert n_below == 256 and order.tolist() == expected
 
 
 def test_no_tolerance_means_reused_only_if_unchanged():
@@ -77,14 +94,16 @@ def _visual_features(vla, ids, pv) -> torch.Tensor:
 
 @pytest.mark.parametrize(("ratio", "guard_fraction", "expected"), [(1.0, 0.1, 256 - 25), (0.6, 0.1, 154),
                                                                      (1.0, 0.0, 256)])
-def test_unchanged_frame_reuses_all_but_the_guard_and_equals_unpatched(vla, ids, frames, vanilla, estimator, ratio,
-                                                                      guard_fraction, expected):
-    """Every token is within tolerance (change 0): reused = N - guard (or the cap); output = unpatched."""
+def test_unchanged_frame_reuses_all_but_the_guard_and_equals_unpatched(vla, eager_vla, ids, frames, vanilla, estimator,
+                                                                      ratio, guard_fraction, expected):
+    """Every token is within tolerance (change 0): reused = N - guard (or the cap); output = unpatched.
+    The guard: the top of the unpatched eager model's text-to-vision attention (layer 15 -> 6 of 12)."""
+    out = eager_prefill(eager_vla, ids, frames[0])
+    prev_attention = text_to_vision(out, 6, vla_text_positions(out))
     with jnd_patch.apply(vla, estimator, policy="jnd_threshold", ratio=ratio, guard_fraction=guard_fraction) as handle:
         tok, log = vla.predict_action_tokens(ids, frames[0])
         assert "no previous step" in handle.last_step.note and handle.last_step.achieved_ratio == 0.0
-        for _ in range(2):
-            prev_attention = handle.state.prev_attention
+        for _ in range(2):  # the same frame: the reused step's attention is the unpatched one again
             tok, log = vla.predict_action_tokens(ids, frames[0])
             step = handle.last_step
             assert step.candidates == 256 and step.fallback == 0
@@ -109,16 +128,18 @@ def test_tiny_margin_and_a_changed_frame_reuse_nothing(vla, ids, frames, vanilla
     assert torch.equal(tok, vanilla[1][0]) and torch.allclose(log, vanilla[1][1], atol=ATOL)
 
 
-def test_reused_set_is_exactly_the_tokens_within_tolerance_minus_the_guard(vla, ids, estimator):
+def test_reused_set_is_exactly_the_tokens_within_tolerance_minus_the_guard(vla, eager_vla, ids, estimator):
     """Independent check on a moving object: change of the projected tokens vs alpha * ||G(f)||.
     Catches: rel instead of abs score, features of the wrong step, a guard from the wrong attention."""
     episode = moving_object_frames(4, seed=3, speed=10)
     margin = 0.3
     with jnd_patch.apply(vla, estimator, policy="jnd_threshold", ratio=1.0, margin=margin) as handle:
-        vla.predict_action_tokens(ids, episode[0])
-        for prev_pv, pv in zip(episode[:-1], episode[1:], strict=False):
-            prev_attention = handle.state.prev_attention
+        for prev_pv, pv in zip(episode[:-1], episode[1:], strict=True):
+            handle.reset()  # a full previous step: its attention is the unpatched model's
+            vla.predict_action_tokens(ids, prev_pv)
             vla.predict_action_tokens(ids, pv)
+            out = eager_prefill(eager_vla, ids, prev_pv)
+            prev_attention = text_to_vision(out, 6, vla_text_positions(out))
             step = handle.last_step
             cur, prev = _visual_features(vla, ids, pv), _visual_features(vla, ids, prev_pv)
             change = (cur - prev).norm(dim=-1)

@@ -11,8 +11,20 @@ from transformers import LlamaForCausalLM
 import jnd_patch
 from jnd_patch import JNDEstimator, JNDPatchError, UnsupportedModelError, adapters, load_estimator
 from jnd_patch.adapters import OFTTrainingModel, toy_prompt_ids
-from jnd_patch.estimators import train as train_module
-from jnd_patch.estimators.data import (
+from jnd_patch.hooks import compat
+from jnd_patch.layout import VisualLayout, resolve_model
+from jnd_patch.libero import preprocess_image
+from jnd_patch.openvla import ACTION_SLOTS, ACTION_TOKEN_START, STOP_INDEX
+from jnd_patch.tiny import (
+    TinyOFT,
+    moving_object_frames,
+    prompt_ids,
+    random_pixel_values,
+    random_proprio,
+    tiny_llama_config,
+)
+from jnd_patch.training import train as train_module
+from jnd_patch.training.data import (
     ObservationSample,
     ShardDataset,
     ShardWriter,
@@ -22,28 +34,14 @@ from jnd_patch.estimators.data import (
     read_libero_hdf5,
     read_shard,
 )
-from jnd_patch.estimators.objective import (
-    ACTION_TOKEN_START,
+from jnd_patch.training.objective import (
     Objective,
     continuous_action_l1,
     discrete_action_kl,
     jnd_loss,
     projector_hook,
 )
-from jnd_patch.estimators.train import TrainConfig, load_target, main, optimizer_path, train
-from jnd_patch.hooks import compat
-from jnd_patch.layout import VisualLayout, resolve_model
-from jnd_patch.libero import preprocess_image
-from jnd_patch.tiny import (
-    ACTION_SLOTS,
-    STOP_INDEX,
-    TinyOFT,
-    moving_object_frames,
-    prompt_ids,
-    random_pixel_values,
-    random_proprio,
-    tiny_llama_config,
-)
+from jnd_patch.training.train import TrainConfig, load_target, main, optimizer_path, train
 
 
 def small_target(seed: int = 0):
@@ -149,6 +147,57 @@ def test_oft_one_view_perturbed_other_clean():
     assert zero.d_act == {0: 0.0, 1: 0.0}
 
 
+def _oft_sample() -> ObservationSample:
+    return ObservationSample(np.concatenate([synthetic_frames(1, 4)[0], synthetic_frames(1, 5)[0]]), "open it",
+                             np.linspace(-1, 1, 8).astype(np.float32), 0, 0)
+
+
+@pytest.mark.parametrize("name", ["tiny", "tiny-oft"])  # discrete KL (OpenVLA), continuous L1 (OFT)
+def test_d_act_alone_trains_the_estimator(name):
+    """With lambda_mag = 0 every gradient comes through D_act, and a small step along it lowers D_act."""
+    target = load_target(name, 0, config=tiny_llama_config(layers=2))
+    vla = target.model.requires_grad_(False)
+    inputs = target.inputs(_sample() if name == "tiny" else _oft_sample())
+    est = fresh_estimator(target)
+    objective = Objective(lambda_mag=0.0)
+    before = jnd_loss(vla, est, inputs, objective)
+    assert float(before.loss.detach()) == pytest.approx(sum(before.d_act.values()), rel=1e-6)
+    before.loss.backward()
+    for view in est.views:  # each view's estimator, through its own perturbed pass
+        assert view.head.weight.grad is not None and view.head.weight.grad.abs().sum() > 0
+    grads = [p.grad for p in est.parameters() if p.grad is not None]
+    norm = torch.sqrt(sum(g.pow(2).sum() for g in grads))
+    with torch.no_grad():
+        for p in est.parameters():
+            if p.grad is not None:
+                p -= 1e-2 * p.grad / norm
+    after = jnd_loss(vla, est, inputs, objective)
+    assert sum(after.d_act.values()) < sum(before.d_act.values())
+
+
+@pytest.mark.parametrize("name", ["tiny", "tiny-oft"])
+def test_noise_perturbation_tests_random_directions(name):
+    """``perturbation="noise"``: D_act sees G(f) * N(0, 1) (so it changes with the noise draw), the
+    magnitude term and the scores see G(f) alone, and the gradient still reaches every view."""
+    target = load_target(name, 0, config=tiny_llama_config(layers=2))
+    vla = target.model.requires_grad_(False)
+    inputs = target.inputs(_sample() if name == "tiny" else _oft_sample())
+    est = fresh_estimator(target)
+    noise = Objective(lambda_mag=0.0, perturbation="noise")
+    torch.manual_seed(1)
+    a = jnd_loss(vla, est, inputs, noise)
+    torch.manual_seed(2)
+    b = jnd_loss(vla, est, inputs, noise)
+    direct = jnd_loss(vla, est, inputs, Objective(lambda_mag=0.0))
+    assert a.magnitude == b.magnitude == direct.magnitude and a.score_abs == direct.score_abs
+    assert a.d_act != b.d_act and a.d_act != direct.d_act  # planted bug caught: noise drawn but not applied
+    a.loss.backward()
+    for view in est.views:
+        assert view.head.weight.grad is not None and view.head.weight.grad.abs().sum() > 0
+    with pytest.raises(JNDPatchError, match="unknown perturbation 'gaussian'"):
+        Objective(perturbation="gaussian")
+
+
 def test_loss_rejects_mismatched_estimator():
     target = small_target()
     est = JNDEstimator(jnd_patch.EstimatorConfig(dim=32, reduction=8))
@@ -164,8 +213,9 @@ def test_one_step_changes_only_the_estimator(shards):
     before = {k: v.clone() for k, v in target.model.state_dict().items()}
     est = fresh_estimator(target)
     est_before = {k: v.clone() for k, v in est.state_dict().items()}
-    train(target, ShardDataset(shards, loop=True), est, TrainConfig(steps=1, batch_size=2, lr=1e-3),
-          progress=False)
+    # lambda_mag = 0: the step must come from D_act (the -lambda_mag * M term alone would move the head too)
+    train(target, ShardDataset(shards, loop=True), est,
+          TrainConfig(steps=1, batch_size=2, lr=1e-3, objective=Objective(lambda_mag=0.0)), progress=False)
     after = target.model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert all(p.grad is None and not p.requires_grad for p in target.model.parameters())
@@ -190,8 +240,8 @@ def test_short_run_lowers_loss_raises_magnitude(shards, tmp_path):
     # the checkpoint records its objective and data, and loads into apply()
     loaded = load_estimator(out)
     tr = loaded.config.training
-    assert tr["objective"]["lambda_mag"] == [0.01] and tr["step"] == 8
-    assert tr["data"]["observations"] == 8 and tr["data"]["sources"] == [{"source": "synthetic"}]
+    assert tr["objective"]["lambda_mag"] == (0.01,) and tr["step"] == 8
+    assert tr["data"]["observations"] == 8 and tr["data"]["sources"] == ({"source": "synthetic"},)
     assert torch.equal(loaded.state_dict()["views.0.head.weight"], est.state_dict()["views.0.head.weight"])
     frames = moving_object_frames(2, seed=0)
     ids = torch.tensor([toy_prompt_ids("put the red block in the basket")])
@@ -209,16 +259,18 @@ def test_cli_train_and_resume(shards, tmp_path, monkeypatch):
     out = tmp_path / "cli.safetensors"
     common = ["--model", "tiny", "--data", str(shards), "--out", str(out), "--batch-size", "1", "--cpu",
               "--no-progress", "--reduction", "8"]
-    assert main([*common, "--steps", "1", "--lambda-mag", "0.02", "--support", "vocab"]) == 0
+    assert main([*common, "--steps", "1", "--lambda-mag", "0.02", "--support", "vocab", "--perturbation", "noise"]) == 0
     first = load_estimator(out)
     assert first.config.training["step"] == 1 and optimizer_path(out).is_file()
-    assert first.config.training["objective"]["lambda_mag"] == [0.02]
+    assert first.config.training["objective"]["lambda_mag"] == (0.02,)
     assert first.config.training["objective"]["support"] == "vocab"
+    assert first.config.training["objective"]["perturbation"] == "noise"
     assert main([*common, "--steps", "2", "--resume", str(out)]) == 0
     second = load_estimator(out)
     assert second.config.training["step"] == 2 and second.config.training["resumed_from"] == str(out)
-    assert second.config.training["objective"]["lambda_mag"] == [0.02]  # the checkpoint's objective carries over
+    assert second.config.training["objective"]["lambda_mag"] == (0.02,)  # the checkpoint's objective carries over
     assert second.config.training["objective"]["support"] == "vocab"
+    assert second.config.training["objective"]["perturbation"] == "noise"
     assert not torch.equal(first.state_dict()["views.0.head.weight"], second.state_dict()["views.0.head.weight"])
     from safetensors import safe_open
 
@@ -327,8 +379,8 @@ def test_collect_writes_what_the_policy_saw(tmp_path, monkeypatch):
     """The glue around ``jnd_patch.libero.run_episode`` (the simulator itself is tested with the rollouts)."""
     import jnd_patch.libero as libero
     from jnd_patch.adapters import load_policy
-    from jnd_patch.estimators.collect import collect
     from jnd_patch.libero import EpisodeResult, Observation
+    from jnd_patch.training.collect import collect
 
     seen: list[tuple[int, Observation]] = []
 
@@ -462,7 +514,7 @@ def test_load_target_trains_real_oft_through_training_model(stand_in_oft, monkey
     tiny, vla, model = stand_in_oft
     base = adapters.load_policy("tiny-oft")  # its toy tokenizer / pixel / proprio glue stands in for the processor
     real = dataclasses.replace(base, name="org/oft", model=vla, training_model=model)
-    monkeypatch.setattr(adapters, "load_policy", lambda name, **kw: real)
+    monkeypatch.setattr(train_module, "load_policy", lambda name, **kw: real)
     target = load_target("org/oft")
     assert target.model is model and (target.views, target.dim, target.backbone) == (2, 64, "openvla_oft")
     sample = ObservationSample(np.concatenate([synthetic_frames(1, 4)[0], synthetic_frames(1, 5)[0]]), "open it",
@@ -475,6 +527,6 @@ def test_load_target_trains_real_oft_through_training_model(stand_in_oft, monkey
     terms.loss.backward()
     assert all(any(p.grad is not None and p.grad.any() for p in v.parameters()) for v in est.views)
     assert all(p.grad is None for p in model.parameters())
-    monkeypatch.setattr(adapters, "load_policy", lambda name, **kw: dataclasses.replace(real, training_model=None))
+    monkeypatch.setattr(train_module, "load_policy", lambda name, **kw: dataclasses.replace(real, training_model=None))
     with pytest.raises(JNDPatchError, match="no training_model"):
         load_target("org/oft")

@@ -13,7 +13,8 @@ from jnd_patch import EstimatorConfig, JNDEstimator, JNDPatchError
 
 viz = pytest.importorskip("jnd_patch.viz")
 from jnd_patch.layout import resolve_model  # noqa: E402
-from jnd_patch.tiny import TinyOFT, frames_to_pixel_values, moving_object_frames, random_proprio  # noqa: E402
+from jnd_patch.openvla import frames_to_pixel_values  # noqa: E402
+from jnd_patch.tiny import TinyOFT, moving_object_frames, random_proprio  # noqa: E402
 
 SCALE = 2
 P = 14 * SCALE  # token patch in pixels

@@ -10,8 +10,8 @@ from jnd_patch import SettingsError
 from jnd_patch import selection as sel
 from jnd_patch.hooks import compat
 from jnd_patch.rankers import (
-    RANKERS,
     RankInputs,
+    VLAPrunerRanker,
     cosine_distance,
     level_ranks,
     max_min_diversity,
@@ -152,13 +152,13 @@ def episode() -> list[torch.Tensor]:
 def spy(monkeypatch):
     """Records the RankInputs the patch gives the ranker."""
     seen: list[RankInputs] = []
-    real = RANKERS["vla_pruner"]
+    real = VLAPrunerRanker.score
 
-    def wrapped(x: RankInputs) -> torch.Tensor:
+    def wrapped(self, x: RankInputs) -> torch.Tensor:
         seen.append(x)
-        return real(x)
+        return real(self, x)
 
-    monkeypatch.setitem(RANKERS, "vla_pruner", wrapped)
+    monkeypatch.setattr(VLAPrunerRanker, "score", wrapped)
     return seen
 
 

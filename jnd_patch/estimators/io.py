@@ -1,47 +1,64 @@
-"""Estimator files: one ``.safetensors`` file, the config as JSON in its metadata.
+"""Estimator files: a ``save_pretrained`` directory, or one ``.safetensors`` file.
 
-Only safetensors is read (never pickle). Loading rebuilds the architecture from the
-metadata and requires the stored tensors to match it exactly.
+Two layouts, both safetensors (never pickle), both rebuilt from their config and checked
+tensor by tensor against it:
+
+* the hub layout of :class:`JNDEstimator` (``save_pretrained`` / ``from_pretrained`` /
+  ``push_to_hub``): ``model.safetensors`` + ``config.json`` in a directory or hub repo;
+* the single-file layout of :func:`save_estimator` (checkpoints of ``jnd_patch.training``,
+  and every estimator file written before the hub layout): the config as JSON in the file's
+  metadata under ``jnd_patch.config``, tagged ``jnd_patch.format = "1"``.
 """
 
 from __future__ import annotations
 
 import os
 
+import safetensors.torch
 import torch
-from safetensors import SafetensorError, safe_open
-from safetensors.torch import save_file
 
 from ..errors import EstimatorFileError
-from .model import EstimatorConfig, JNDEstimator
+from .model import CONFIG_NAME, WEIGHTS_NAME, EstimatorConfig, JNDEstimator, check_weights, read_tensors
 
-FORMAT_KEY = "jnd_patch.format"
+FORMAT_KEY = "jnd_patch.format"  # the estimator file's own key (observation shards and optimiser states use others)
 CONFIG_KEY = "jnd_patch.config"
 FORMAT_VERSION = "1"
 
 
-def save_estimator(estimator: JNDEstimator, path: str | os.PathLike) -> None:
-    """Write weights and config (architecture, backbone, training provenance) to ``path``."""
+def save_estimator(estimator: JNDEstimator, path: str | os.PathLike, *, config: EstimatorConfig | None = None) -> None:
+    """Write weights and config (architecture, backbone, training provenance) to one ``path``.
+
+    ``config`` stores another config than the estimator's own (same architecture; e.g. a checkpoint's
+    provenance) without touching the estimator.
+    """
+    config = estimator.config if config is None else config
+    if config.num_tokens != estimator.config.num_tokens or config.dim != estimator.config.dim:
+        raise EstimatorFileError(f"save_estimator: config {config} does not describe this estimator")
     tensors = {k: v.detach().to("cpu").contiguous() for k, v in estimator.state_dict().items()}
-    meta = {FORMAT_KEY: FORMAT_VERSION, CONFIG_KEY: estimator.config.to_json()}
-    save_file(tensors, os.fspath(path), metadata=meta)
+    meta = {FORMAT_KEY: FORMAT_VERSION, CONFIG_KEY: config.to_json()}
+    safetensors.torch.save_file(tensors, os.fspath(path), metadata=meta)
 
 
 def load_estimator(path: str | os.PathLike, device: str | torch.device = "cpu") -> JNDEstimator:
-    """Load an estimator written by :func:`save_estimator`; anything else is rejected."""
+    """An estimator file of :func:`save_estimator` or a ``save_pretrained`` directory; anything else is rejected.
+
+    Hub repos: ``JNDEstimator.from_pretrained("org/name")``.
+    """
     try:
         path = os.fspath(path)
     except TypeError:
         raise EstimatorFileError(f"estimator path must be a str or os.PathLike, got {type(path).__name__}") from None
     if os.path.isdir(path):
-        raise EstimatorFileError(f"estimator path {path!r} is a directory; pass the .safetensors file in it")
+        if not os.path.isfile(os.path.join(path, CONFIG_NAME)):
+            raise EstimatorFileError(f"estimator path {path!r} is a directory without {CONFIG_NAME} and "
+                                     f"{WEIGHTS_NAME} (JNDEstimator.save_pretrained); pass the .safetensors file in it")
+        return JNDEstimator.from_pretrained(path).to(device).eval()
     if not os.path.isfile(path):
         raise EstimatorFileError(f"estimator file {path!r} does not exist")
     try:
-        with safe_open(path, framework="pt") as f:
+        with safetensors.safe_open(path, framework="pt") as f:
             meta = f.metadata() or {}
-            tensors = {k: f.get_tensor(k) for k in f.keys()}
-    except (SafetensorError, OSError, ValueError) as exc:
+    except (safetensors.SafetensorError, OSError, ValueError) as exc:
         raise EstimatorFileError(
             f"{path!r} is not a readable safetensors file ({exc}); estimators are saved with "
             "jnd_patch.save_estimator"
@@ -56,29 +73,6 @@ def load_estimator(path: str | os.PathLike, device: str | torch.device = "cpu") 
     except (ValueError, TypeError) as exc:
         raise EstimatorFileError(f"{path!r}: invalid estimator config in metadata: {exc}") from exc
     model = JNDEstimator(config)
-    expected = {k: tuple(v.shape) for k, v in model.state_dict().items()}
-    got = {k: tuple(v.shape) for k, v in tensors.items()}
-    if expected != got:
-        missing = sorted(set(expected) - set(got))
-        extra = sorted(set(got) - set(expected))
-        wrong = sorted(k for k in set(expected) & set(got) if expected[k] != got[k])
-        raise EstimatorFileError(
-            f"{path!r}: tensors do not match the config it declares "
-            f"(missing={missing[:3]}, unexpected={extra[:3]}, wrong shape={wrong[:3]})"
-        )
-    _check_values(path, tensors)
-    model.load_state_dict(tensors)
+    check_weights(path, model, read_tensors(path))
+    safetensors.torch.load_model(model, path, strict=True)
     return model.to(device).eval()
-
-
-def _check_values(path: str, tensors: dict[str, torch.Tensor]) -> None:
-    """Floating-point and finite: NaN weights would give all-NaN scores and a silent fallback order."""
-    for name, t in sorted(tensors.items()):
-        if not t.is_floating_point():
-            raise EstimatorFileError(f"{path!r}: tensor {name!r} has dtype {t.dtype}; estimator weights are "
-                                     "floating point (re-save it with jnd_patch.save_estimator)")
-        bad = int((~torch.isfinite(t)).sum())
-        if bad:
-            raise EstimatorFileError(f"{path!r}: tensor {name!r} holds {bad} non-finite value(s) (NaN/inf) of "
-                                     f"{t.numel()}; the training run diverged or the file is damaged: retrain or use "
-                                     "an earlier checkpoint")

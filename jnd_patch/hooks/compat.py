@@ -1,8 +1,11 @@
 """All transformers-version glue lives here, and nowhere else.
 
 Supported: 4.40.1 (OpenVLA's pin; layer returns a tuple, RoPE inside each attention,
-cache passed as ``past_key_value``) and 5.27.1 (layer returns a tensor, RoPE at model
-level, cache passed as ``cache``). Versions in between or newer get a warning.
+attention returns ``(out, weights, cache)`` and scales by ``1/sqrt(head_dim)``, cache passed
+as ``past_key_value``) and 5.27.1 (layer returns a tensor, RoPE at model level and passed to
+each attention as ``position_embeddings``, attention returns ``(out, weights)`` and scales by
+its ``scaling`` attribute, cache passed as ``cache``). Versions in between or newer get a
+warning; the switch points below are the releases that changed each behaviour.
 """
 
 from __future__ import annotations
@@ -22,8 +25,13 @@ TESTED_VERSIONS = ("4.40.1", "5.27.1")
 MIN_VERSION = Version("4.40.0")
 VERSION = Version(transformers.__version__)
 LAYER_RETURNS_TUPLE = VERSION < Version("4.54.0")
+ATTENTION_REFACTOR = Version("4.48.0")  # attention: ``scaling`` attribute, returns (out, weights)
+ATTENTION_RETURNS_CACHE = VERSION < ATTENTION_REFACTOR
 CACHE_KWARGS = ("cache", "past_key_values", "past_key_value")
 CACHE_KWARG = "cache" if VERSION >= Version("5.24.0") else "past_key_values"
+# the keyword a decoder layer passes its attention the cache under
+ATTENTION_CACHE_KWARG = "cache" if VERSION >= Version("5.24.0") else (
+    "past_key_values" if VERSION >= Version("4.56.0") else "past_key_value")
 ADDITIVE_4D_MASKS = VERSION >= Version("4.41.0")  # transformers PR #30348
 REMOTE_CODE_BREAKS = Version("4.50.0")  # OpenVLA's hub code (trust_remote_code) fails from here on
 
@@ -37,6 +45,9 @@ __all__ = [
     "rotary_cos_sin",
     "output_cache",
     "CACHE_KWARG",
+    "ATTENTION_CACHE_KWARG",
+    "attention_output",
+    "attention_scaling",
     "full_attention_mask",
 ]
 
@@ -57,7 +68,11 @@ def check_version() -> None:
 
 
 def remote_code_works() -> bool:
-    """Whether OpenVLA's hub code (``trust_remote_code``) runs on this transformers (NOTES section 1)."""
+    """Whether OpenVLA's hub code (``trust_remote_code``) runs on this transformers.
+
+    From 4.50 on it breaks: its ``_supports_sdpa`` property fails, and an empty-but-truthy
+    ``DynamicCache`` makes ``generate`` drop the image (constant actions).
+    """
     return VERSION < REMOTE_CODE_BREAKS
 
 
@@ -88,6 +103,28 @@ def layer_output(hidden: torch.Tensor, kwargs: dict[str, Any]) -> Any:
     if kwargs.get("use_cache"):
         out += (find_cache(kwargs),)
     return out
+
+
+def attention_scaling(attn: nn.Module) -> float | None:
+    """The factor this version's attention multiplies ``q @ k^T`` by; None for ``1/sqrt(head_dim)``.
+
+    From 4.48 on the module's ``scaling`` attribute (a subclass or a user may change it);
+    before, the attention has none and always uses ``1/sqrt(head_dim)``. None (SDPA's own
+    default) keeps the default case bit-identical to a call without ``scale``.
+    """
+    if ATTENTION_RETURNS_CACHE:
+        return None
+    scaling = getattr(attn, "scaling", None)
+    return None if scaling is None or float(scaling) == attn.head_dim ** -0.5 else float(scaling)
+
+
+def attention_output(out: torch.Tensor, cache: Any) -> tuple:
+    """What this version's attention module returns: ``(out, weights[, cache])``.
+
+    The patch computes no weights (``None``, as SDPA gives), but keeps the structure, so a
+    hook on ``self_attn`` reading ``output[0]`` / ``output[1]`` works as without the patch.
+    """
+    return (out, None, cache) if ATTENTION_RETURNS_CACHE else (out, None)
 
 
 def rotary_cos_sin(decoder: nn.Module, like: torch.Tensor, position_ids: torch.Tensor):

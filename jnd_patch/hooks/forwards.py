@@ -1,6 +1,6 @@
 """Patched Llama decoder-layer and attention forwards (stale-KV reuse and pruning).
 
-During a planned forward, each layer ``i >= plan.own_from`` runs here instead of in
+During a planned forward, each layer ``i >= plan.first_layer`` runs here instead of in
 transformers. KV reuse: positions reused at a controlled layer leave the hidden-state
 sequence (no Q/K/V/O/MLP work for them from then on), their keys/values are the
 previous step's, and the recomputed positions refresh the store. Pruning: pruned
@@ -9,6 +9,11 @@ later layers; the decode steps on that ragged cache run here too, with masks siz
 each layer's cache. A prefill's last layer puts the sequence back into its original
 layout. Every other call (unplanned decode steps, early layers, no plan) goes to the
 original forward untouched.
+
+The patched attention keeps the module's contract: it is called through ``self_attn(...)``
+with the keywords transformers' layer uses (so hooks on ``self_attn`` run and see them),
+returns the version's tuple (``compat.attention_output``), and honours the module's
+``scaling`` and the ``position_embeddings`` the model passes.
 """
 
 from __future__ import annotations
@@ -32,7 +37,7 @@ def layer_forward(layer: nn.Module, idx: int, get_plan: Callable[[], StepPlan | 
     def make(original: Callable) -> Callable:
         def forward(hidden_states: torch.Tensor, *args: Any, **kwargs: Any) -> Any:
             plan = get_plan()
-            if plan is None or idx < plan.own_from:
+            if plan is None or idx < plan.first_layer:
                 return original(hidden_states, *args, **kwargs)
             if args:
                 raise UnsupportedModelError(
@@ -47,14 +52,18 @@ def layer_forward(layer: nn.Module, idx: int, get_plan: Callable[[], StepPlan | 
 
 
 def attention_forward(attn: nn.Module, idx: int):
-    """Factory for ``replace_forward``: the attention forward of layer ``idx``."""
+    """Factory for ``replace_forward``: the attention forward of layer ``idx``.
+
+    Only a call with ``jnd_plan`` (from ``_layer_step``) runs the plugin's attention; any
+    other call is the original's.
+    """
 
     def make(original: Callable) -> Callable:
-        def forward(hidden_states: torch.Tensor, *args: Any, jnd_plan: StepPlan | None = None,
-                    jnd_cache: Any = None, **kwargs: Any) -> Any:
+        def forward(*args: Any, jnd_plan: StepPlan | None = None, **kwargs: Any) -> Any:
             if jnd_plan is None:
-                return original(hidden_states, *args, **kwargs)
-            return _attention_step(attn, idx, jnd_plan, jnd_cache, hidden_states)
+                return original(*args, **kwargs)
+            hidden = args[0] if args else kwargs.pop("hidden_states")
+            return _attention_step(attn, idx, jnd_plan, hidden, kwargs)
 
         return forward
 
@@ -62,15 +71,20 @@ def attention_forward(attn: nn.Module, idx: int):
 
 
 def _layer_step(layer: nn.Module, idx: int, plan: StepPlan, hidden: torch.Tensor, kwargs: dict) -> Any:
-    if idx == plan.compress_at:  # the selection reads this forward's layer K-1 attention
-        plan.compress_at = -1
-        plan.on_compress(plan)
-    if idx in plan.drop:
-        hidden = hidden.index_select(1, plan.drop[idx])
+    deferred = plan.deferred
+    if deferred is not None and idx == deferred.layer:  # the selection reads this forward's layer K-1 attention
+        plan.deferred = None
+        deferred.run(plan)
+    if idx in plan.keep_rows:
+        hidden = hidden.index_select(1, plan.keep_rows[idx])
     residual = hidden
+    cache = compat.find_cache(kwargs)
     attn_out = layer.self_attn(
-        layer.input_layernorm(hidden), jnd_plan=plan, jnd_cache=compat.find_cache(kwargs)
-    )
+        hidden_states=layer.input_layernorm(hidden),
+        position_embeddings=plan.layer_rope(idx, kwargs.get("position_embeddings")),
+        **{compat.ATTENTION_CACHE_KWARG: cache},
+        jnd_plan=plan,
+    )[0]
     hidden = residual + attn_out
     hidden = hidden + layer.mlp(layer.post_attention_layernorm(hidden))
     if idx == plan.last_layer and plan.prefill:
@@ -91,10 +105,10 @@ def _restore_layout(plan: StepPlan, hidden: torch.Tensor) -> torch.Tensor:
         full.index_copy_(1, kept, hidden)
         reused = plan.reused[plan.last_layer]
         if reused.numel():
-            full.index_copy_(1, plan.vis_start + reused, plan.prev_final.index_select(1, reused).to(hidden.dtype))
+            full.index_copy_(1, plan.vis_start + reused, plan.stale_final.index_select(1, reused).to(hidden.dtype))
         hidden = full
     if plan.reusing:
-        plan.final_visual = hidden[:, plan.vis_start : plan.vis_start + plan.num_visual].detach()
+        plan.record.final_visual = hidden[:, plan.vis_start : plan.vis_start + plan.num_visual].detach()
     return hidden
 
 
@@ -109,57 +123,64 @@ def _scatter_stale(fresh: torch.Tensor, stale: torch.Tensor, plan: StepPlan, idx
     return full
 
 
-def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, cache: Any, x: torch.Tensor) -> torch.Tensor:
+def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, x: torch.Tensor, kwargs: dict) -> tuple:
+    """The attention of layer ``idx`` over the plan's rows and keys; returns the module's tuple."""
     b, n, _ = x.shape
     hd = attn.head_dim
+    cache = compat.find_cache(kwargs)
+    rope = kwargs.get("position_embeddings")
     q = attn.q_proj(x).view(b, n, -1, hd).transpose(1, 2)
     k = attn.k_proj(x).view(b, n, -1, hd).transpose(1, 2)
     v = attn.v_proj(x).view(b, n, -1, hd).transpose(1, 2)
-    q, k = compat.apply_rotary_pos_emb(q, k, *plan.rope[idx])
+    q, k = compat.apply_rotary_pos_emb(q, k, *(rope if rope is not None else plan.layer_rope(idx, None)))
     keys, values = k, v
     if plan.reusing:
-        stale_k, stale_v = plan.prev_kv.get(idx, (None, None))
+        stale_k, stale_v = plan.stale_kv.get(idx, (None, None))
         keys, values = _scatter_stale(k, stale_k, plan, idx), _scatter_stale(v, stale_v, plan, idx)
         vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
-        plan.new_kv[idx] = (keys[:, :, vis].detach(), values[:, :, vis].detach())
+        plan.record.new_kv[idx] = (keys[:, :, vis].detach(), values[:, :, vis].detach())
     if cache is not None:
         keys, values = cache.update(keys, values, idx)
     groups = q.shape[1] // keys.shape[1]
     keys, values = compat.repeat_kv(keys, groups), compat.repeat_kv(values, groups)
+    scale = compat.attention_scaling(attn)
     mask = plan.mask.get(idx)
     if mask is None:  # rows == keys: causal over the rows (or bidirectional); else one query sees all
-        out = F.scaled_dot_product_attention(q, keys, values, is_causal=plan.causal and keys.shape[2] == n)
+        out = F.scaled_dot_product_attention(q, keys, values, is_causal=plan.causal and keys.shape[2] == n,
+                                             scale=scale)
     else:
-        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask)
-    _record(plan, idx, q[0].detach(), keys[0].detach())
-    return attn.o_proj(out.transpose(1, 2).reshape(b, n, -1))
+        out = F.scaled_dot_product_attention(q, keys, values, attn_mask=mask, scale=scale)
+    _record(plan, idx, q[0].detach(), keys[0].detach(), scale)
+    return compat.attention_output(attn.o_proj(out.transpose(1, 2).reshape(b, n, -1)), cache)
 
 
-def _record(plan: StepPlan, idx: int, q: torch.Tensor, keys: torch.Tensor) -> None:
+def _record(plan: StepPlan, idx: int, q: torch.Tensor, keys: torch.Tensor, scale: float | None) -> None:
     """Attention rows the selection of the next step reads, from q and k (never output_attentions).
 
     Only layers whose keys are the full sequence record (KV reuse keeps them full; pruning
     records before its cut).
     """
+    record = plan.record
     vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
     kept = plan.kept[idx]
-    protect = plan.reusing and idx == plan.attn_layer
+    protect = plan.reusing and idx == plan.protect_layer
     entropy = plan.reusing and plan.record_entropy and idx >= plan.entropy_from
-    if idx in plan.text_rows and (protect or entropy or idx == plan.rank_layer):
-        probs = attention_probs(q[:, plan.text_rows[idx]], keys, plan.text_pos, plan.causal)
+    ranker = idx == plan.ranker_layer
+    if idx in plan.text_row_index and (protect or entropy or ranker):
+        probs = attention_probs(q[:, plan.text_row_index[idx]], keys, plan.text_pos, plan.causal, scale)
         if entropy:
-            plan.entropy[idx] = mean_entropy(probs)
+            record.entropy[idx] = mean_entropy(probs)
         if protect:
-            plan.attention = probs.mean(dim=(0, 1))[vis]
-        if idx == plan.rank_layer:
-            plan.rank_rows["text_rows"] = probs.mean(dim=0)[:, vis]
-            last = attention_probs(q[:, -1:], keys, kept[-1:], plan.causal)
-            plan.rank_rows["last_row"] = last.mean(dim=(0, 1))[vis]
-            if plan.record_prefill:  # all rows are still present at layer K-1 (K = the first compressed layer)
-                plan.rank_rows["prefill_row"] = mean_attention(q, keys, kept, plan.causal)[vis]
-    rows = plan.action_rows.get(idx)
+            record.protect_attention = probs.mean(dim=(0, 1))[vis]
+        if ranker:
+            record.ranker_rows["text_rows"] = probs.mean(dim=0)[:, vis]
+            last = attention_probs(q[:, -1:], keys, kept[-1:], plan.causal, scale)
+            record.ranker_rows["last_row"] = last.mean(dim=(0, 1))[vis]
+            if plan.record_prefill_row:  # all rows are still present at layer K-1 (K = the first compressed layer)
+                record.ranker_rows["prefill_row"] = mean_attention(q, keys, kept, plan.causal, scale=scale)[vis]
+    rows = plan.action_row_index.get(idx)
     if rows is not None and rows.numel():
-        probs = attention_probs(q[:, rows], keys, kept[rows], plan.causal)
+        probs = attention_probs(q[:, rows], keys, kept[rows], plan.causal, scale)
         total = probs.mean(dim=0)[:, vis].sum(dim=0)
-        plan.action_sum = total if plan.action_sum is None else plan.action_sum + total
-        plan.action_count += rows.numel()
+        record.action_sum = total if record.action_sum is None else record.action_sum + total
+        record.action_count += rows.numel()

@@ -6,7 +6,7 @@ One file per task, ``<task name>_demo.hdf5``, as LIBERO ships them: ``data`` (at
 state the episode starts from), ``rewards``, ``dones``, ``robot_states`` and ``obs/``
 (``agentview_rgb``, ``eye_in_hand_rgb``: raw renders as the simulator returns them, uint8;
 ``ee_states`` = eef position + axis-angle, ``ee_pos``, ``ee_ori``, ``gripper_states``,
-``joint_states``). ``jnd_patch.estimators.data.convert_libero_hdf5`` and LIBERO's own tools read
+``joint_states``). ``jnd_patch.training.data.convert_libero_hdf5`` and LIBERO's own tools read
 them.
 
 An episode follows the evaluation's loop: reset, ``set_init_state``, 10 no-op wait steps (not

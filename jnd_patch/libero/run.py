@@ -7,8 +7,8 @@
 
 from __future__ import annotations
 
+import ast
 import gc
-import os
 import time
 import traceback
 import zlib
@@ -24,13 +24,13 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from ..adapters import TINY, Policy, load_policy, resolve_dtype
-from ..adapters import resolve_device as check_device
+from ..adapters import TINY, Policy, load_policy, resolve_device, resolve_dtype
+from ..cli import flag
 from ..errors import JNDPatchError, check_int
 from ..estimators import load_estimator
+from ..openvla import images_to_frames
 from ..patch import PatchSettings, apply
 from ..rankers import RANKERS
-from ..tiny import images_to_frames
 from . import protocol
 from .env import LiberoTask, load_tasks
 from .metrics import TIMING_NAMES, QueryStats, QueryTimer, query_stats
@@ -42,6 +42,7 @@ from .records import (
     fingerprint_id,
     missing_shards,
     owns,
+    parse_shard,
     read_records,
     shard_file,
 )
@@ -163,30 +164,64 @@ class Setting:
         return "vanilla" if self.policy == VANILLA else f"{self.policy}_{self.ratio:g}_{self.ranker}"
 
 
+def parse_options(items: list[str]) -> dict[str, object]:
+    """``KEY=VALUE`` pairs; values are Python literals (numbers, tuples, True) or plain strings."""
+    out: dict[str, object] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise JNDPatchError(f"--option {item!r}: expected KEY=VALUE, e.g. k_stable=150")
+        try:
+            out[key] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            out[key] = value
+    return out
+
+
 @dataclass
 class RolloutConfig:
-    """Everything ``examples/libero_rollout.py`` takes (its flags, one to one)."""
+    """Everything ``examples/libero_rollout.py`` takes: each field declares its own flag
+    (``jnd_patch.cli``), so the script's command line is built from this class."""
 
-    model: str = "tiny"  # "tiny", "tiny-oft", hub id or local path; "{suite}" -> e.g. libero-spatial
-    suites: list[str] = field(default_factory=lambda: ["libero_spatial"])
-    task_ids: list[int] | None = None
-    trials: int = protocol.TRIALS_PER_TASK
-    policies: list[str] = field(default_factory=lambda: ["strict_guarded"])
-    ratios: list[float] = field(default_factory=lambda: [0.6])
-    rankers: list[str] = field(default_factory=lambda: ["jnd"])
-    estimator: str | None = None  # path; "{suite}" expands as in model
-    seed: int = protocol.EVAL_SEED
-    device: str = "auto"
-    dtype: str = "auto"
-    max_steps: int | None = None
-    out: Path = Path("out/libero")
-    shard: tuple[int, int] = (0, 1)
-    save_frames: Path | None = None
-    save_every: int = 1
-    retry_errors: bool = False
-    progress: bool = True
-    threads: int | None = None  # torch CPU threads; None: 1 on CPU (see Rollout), untouched on GPU
-    options: dict[str, Any] = field(default_factory=dict)  # more jnd_patch.apply options (k_stable=150, ...)
+    model: str = field(default="tiny", metadata=flag(
+        help="tiny | tiny-oft | hub id | local path; '{suite}' expands to e.g. libero-spatial"))
+    suites: list[str] = field(default_factory=lambda: ["libero_spatial"], metadata=flag(
+        "--suite", nargs="+", help=f"one or more of {sorted(protocol.SUITES)}"))
+    task_ids: list[int] | None = field(default=None, metadata=flag(
+        nargs="+", type=int, help="task indices (default: all)"))
+    trials: int = field(default=protocol.TRIALS_PER_TASK, metadata=flag(help="trials per task (initial states)"))
+    policies: list[str] = field(default_factory=lambda: ["strict_guarded"], metadata=flag(
+        "--policy", nargs="+", help="none (vanilla) | soft | strict_guarded | jnd_threshold (--ratio is its cap; "
+        "--option margin=ALPHA) | budgeted; several to compare"))
+    ratios: list[float] = field(default_factory=lambda: [0.6], metadata=flag(
+        "--ratio", "--ratios", nargs="+", type=float, help="reuse / prune ratio(s); one row per ratio and ranker"))
+    rankers: list[str] = field(default_factory=lambda: ["jnd"], metadata=flag(
+        "--ranker", nargs="+", help="jnd (needs --estimator) | random | vla_cache | ... ; several to sweep"))
+    estimator: str | None = field(default=None, metadata=flag(
+        help="estimator .safetensors file or save_pretrained directory; '{suite}' expands as in --model"))
+    seed: int = field(default=protocol.EVAL_SEED, metadata=flag(help="seed of every episode (with suite, task, trial)"))
+    device: str = field(default="auto", metadata=flag(help="auto | cpu | cuda | cuda:N"))
+    dtype: str = field(default="auto", metadata=flag(
+        help="auto (real checkpoints: bfloat16 on GPU, float32 on CPU; the tiny models stay float32 on GPU too) | "
+        "float32 | bfloat16"))
+    max_steps: int | None = field(default=None, metadata=flag(type=int, help="cut episodes at this many policy steps"))
+    out: Path = field(default=Path("out/libero"), metadata=flag(type=Path, help="directory for records and tables"))
+    shard: tuple[int, int] = field(default=(0, 1), metadata=flag(
+        default=None, convert=parse_shard, help="i/n: run every n-th (task, trial) pair from i "
+        "(default under accelerate launch: its rank and world size)"))
+    save_frames: Path | None = field(default=None, metadata=flag(
+        type=Path, help="write per-step overlays, one GIF and one heatmap sheet per episode"))
+    save_every: int = field(default=1, metadata=flag(
+        help="with --save-frames: every k-th control step (a query is drawn when its action chunk covers a "
+        "multiple of k)"))
+    retry_errors: bool = field(default=False, metadata=flag(
+        help="rerun episodes recorded with an error (interrupted ones always rerun)"))
+    progress: bool = field(default=True, metadata=flag("--no-progress", action="store_false", help="no progress bar"))
+    threads: int | None = field(default=None, metadata=flag(
+        type=int, help="torch CPU threads (default on CPU: 1, the renderer shares the cores; untouched on GPU)"))
+    options: dict[str, Any] = field(default_factory=dict, metadata=flag(
+        "--option", action="append", default=[], metavar="KEY=VALUE", convert=lambda items: parse_options(items),
+        help="more jnd_patch.apply options, e.g. --option k_stable=150 --option compress_views=(0,)"))
 
     def settings(self) -> list[Setting]:
         out = [Setting(VANILLA, 0.0, "-")] if VANILLA in self.policies else []
@@ -201,7 +236,7 @@ def check_config(cfg: RolloutConfig) -> None:
     for suite in cfg.suites:
         protocol.suite_spec(suite)
     if not cfg.policies:
-        raise JNDPatchError("--policy: name at least one of none, soft, strict_guarded, budgeted")
+        raise JNDPatchError("--policy: name at least one of none, soft, strict_guarded, jnd_threshold, budgeted")
     compress = [s for s in cfg.settings() if s.policy != VANILLA]
     unknown = sorted(set(cfg.options) - set(PatchSettings.__dataclass_fields__))
     if unknown:
@@ -231,21 +266,11 @@ def check_config(cfg: RolloutConfig) -> None:
         raise JNDPatchError(f"--out {cfg.out} is a file; records and tables go into a directory")
     counts = {"--trials": cfg.trials, "--save-every": cfg.save_every, "--max-steps": cfg.max_steps,
               "--threads": cfg.threads}
-    for flag, value in counts.items():
+    for name, value in counts.items():
         if value is not None:
-            check_int(flag, value, 1, error=JNDPatchError,
-                      hint=" (an episode of 0 steps would record a failure that never ran)" if flag == "--max-steps"
+            check_int(name, value, 1, error=JNDPatchError,
+                      hint=" (an episode of 0 steps would record a failure that never ran)" if name == "--max-steps"
                       else "")
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto``: CUDA if present, else CPU; plain ``cuda`` is ``cuda:LOCAL_RANK`` (one GPU per
-    ``accelerate launch`` process). CUDA asked for but absent is refused (``adapters.resolve_device``)."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and torch.cuda.is_available():
-        name = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
-    return check_device(name)
 
 
 def expand(template: str | None, suite: str) -> str | None:

@@ -26,10 +26,10 @@ import torch
 from huggingface_hub import PyTorchModelHubMixin
 from torch import nn
 
-from ..tiny import ACTION_DIM, N_BINS, TinyOFT, TinyOpenVLA, tiny_llama_config
+from ..openvla import ACTION_DIM, ACTION_TOKEN_END, N_BINS
+from ..tiny import TinyOFT, TinyOpenVLA, tiny_llama_config
 
 POLICY_TAG = "jnd_patch.policy"  # config.json key that marks a checkpoint of this module
-ACTION_TOKEN_END = 32000  # OpenVLA: token = 32000 - digitize(a, linspace(-1, 1, 256))
 GRIPPER = ACTION_DIM - 1  # not normalised: the data's 0 (close) .. 1 (open)
 
 

@@ -27,8 +27,8 @@ import torch.nn.functional as F
 
 from ..adapters import toy_prompt_ids
 from ..errors import JNDPatchError
-from ..estimators.train import load_optimizer, save_optimizer
-from ..tiny import ACTION_DIM, EMPTY_TOKEN, NUM_ACTIONS_CHUNK
+from ..openvla import ACTION_DIM, EMPTY_TOKEN, NUM_ACTIONS_CHUNK
+from ..training.train import load_optimizer, save_optimizer
 from .data import (
     DemoCache,
     build_cache,

@@ -1,4 +1,4 @@
-"""Train an Action-JND estimator against a frozen VLA: ``python -m jnd_patch.estimators.train``.
+"""Train an Action-JND estimator against a frozen VLA: ``python -m jnd_patch.training.train``.
 
 One CPU or GPU as is; many GPUs data-parallel under ``accelerate launch`` (each rank streams
 every n-th observation of the shards, gradients are averaged by accelerate / DDP). The VLA
@@ -27,12 +27,20 @@ from safetensors.torch import save_file
 from torch import nn
 from transformers import LlamaConfig
 
+from .. import tiny
+from ..adapters import TINY, load_policy
+from ..cli import add_arguments, flag, from_args, given
 from ..errors import JNDPatchError
+from ..estimators.io import load_estimator, save_estimator
+from ..estimators.model import EstimatorConfig, JNDEstimator
 from ..layout import resolve_model
 from .data import ObservationSample, ShardDataset, describe_shards
-from .io import load_estimator, save_estimator
-from .model import EstimatorConfig, JNDEstimator
 from .objective import Objective, PolicyInputs, is_continuous, jnd_loss
+
+try:
+    from accelerate.utils import set_seed
+except ImportError as exc:  # pragma: no cover - the [train] extra installs it
+    raise ImportError("estimator training needs accelerate: pip install 'jnd-patch[train]'") from exc
 
 OPTIM_FORMAT_KEY = "jnd_patch.optimizer"
 OPTIM_FORMAT = "adamw/1"
@@ -42,16 +50,17 @@ OPTIM_FORMAT = "adamw/1"
 class TrainConfig:
     """Optimisation settings (the loss weights are in ``objective``)."""
 
-    steps: int = 1000
-    batch_size: int = 8  # observations per rank per optimizer step
-    lr: float = 3e-4
-    weight_decay: float = 0.0
-    grad_clip: float = 1.0
-    objective: Objective = field(default_factory=Objective)
-    views: tuple[int, ...] | None = None  # estimator views to train (None: all)
-    log_every: int = 1
-    save_every: int = 0  # 0: save at the end only
-    seed: int = 0
+    steps: int = field(default=1000, metadata=flag(help="optimizer steps (in all, counting a resumed run's)"))
+    batch_size: int = field(default=8, metadata=flag(help="observations per process per step"))
+    lr: float = field(default=3e-4, metadata=flag(help="AdamW learning rate"))
+    weight_decay: float = field(default=0.0, metadata=flag(help="AdamW weight decay"))
+    grad_clip: float = field(default=1.0, metadata=flag(help="gradient-norm clip (0: none)"))
+    objective: Objective = field(default_factory=Objective, metadata=flag(hidden=True))  # its own flags
+    views: tuple[int, ...] | None = field(default=None, metadata=flag(
+        nargs="+", type=int, convert=lambda v: None if not v else tuple(v), help="train only these estimator views"))
+    log_every: int = field(default=1, metadata=flag(help="progress-bar update every k steps"))
+    save_every: int = field(default=0, metadata=flag(help="checkpoint every k steps (0: at the end only)"))
+    seed: int = field(default=0, metadata=flag(help="seed of the initialisation and of the data order"))
 
     def __post_init__(self) -> None:
         if self.steps < 1 or self.batch_size < 1 or self.lr <= 0:
@@ -85,9 +94,6 @@ def load_target(name: str, seed: int = 0, device: str | torch.device = "cpu",
     ``training_model`` (``jnd_patch.adapters.OFTTrainingModel``: the VLA's ``.projector`` and a
     differentiable ``action_chunk``); the tiny models are their own training models.
     """
-    from .. import tiny
-    from ..adapters import TINY, load_policy
-
     policy = load_policy(name, device=device, seed=seed)
     model = policy.model if policy.training_model is None else policy.training_model
     if config is not None:
@@ -193,7 +199,7 @@ def train(target: Target, data: Iterable[ObservationSample], estimator: JNDEstim
     Only the estimator's parameters are optimised; ``target.model`` is frozen in place.
     """
     acc = accelerator or _accelerator(cpu=not torch.cuda.is_available())
-    torch.manual_seed(config.seed + start_step)
+    set_seed(config.seed + start_step)
     vla = prepare_vla(target.model, acc.device)
     estimator = estimator.to(acc.device, torch.float32).train()
     bare = estimator
@@ -268,41 +274,27 @@ def save_checkpoint(estimator: JNDEstimator, opt: torch.optim.Optimizer, out: st
         "step": step, "steps": config.steps, "batch_size": config.batch_size, "world_size": world_size,
         "lr": config.lr, "weight_decay": config.weight_decay, "grad_clip": config.grad_clip, "seed": config.seed,
     }
-    estimator.config = dataclasses.replace(estimator.config, training=training)
-    _atomic(lambda p: save_estimator(estimator, p), out)
+    stored = dataclasses.replace(estimator.config, training=training)  # the estimator itself is left as it is
+    _atomic(lambda p: save_estimator(estimator, p, config=stored), out)
     _atomic(lambda p: save_optimizer(opt, p), optimizer_path(out))
 
 
 # ---- CLI ----------------------------------------------------------------------------------
+ARCHITECTURE = ("reduction", "n_spatial", "n_mixing", "bound")  # EstimatorConfig fields a new run sets by flag
+
+
 def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m jnd_patch.estimators.train", description=__doc__.split("\n")[0])
+    """Run flags here; optimisation, objective and architecture flags come from their dataclasses."""
+    p = argparse.ArgumentParser(prog="python -m jnd_patch.training.train", description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True, help="tiny, tiny-oft, or a hub id / local path (see jnd_patch.adapters)")
     p.add_argument("--data", required=True, nargs="+", help="observation shard directories or files")
     p.add_argument("--out", required=True, help="estimator checkpoint to write (.safetensors)")
     p.add_argument("--resume", help="estimator checkpoint to continue from (its optimizer state beside it)")
-    p.add_argument("--steps", type=int, default=1000)
-    p.add_argument("--batch-size", type=int, default=8, help="observations per process per step")
-    p.add_argument("--lr", type=float, default=3e-4)
-    p.add_argument("--weight-decay", type=float, default=0.0)
-    p.add_argument("--grad-clip", type=float, default=1.0)
+    add_arguments(p, TrainConfig)
     # objective flags default to None: the paper's values for a new run, the checkpoint's on --resume
-    p.add_argument("--lambda-act", type=float, default=None, help="default 1.0")
-    p.add_argument("--lambda-mag", type=float, nargs="+", default=None,
-                   help="one value, or one per view (primary first); default 0.01 (OpenVLA) / 3e-4 5e-4 (OFT)")
-    p.add_argument("--lambda-p", type=float, default=None, help="OFT translation weight, default 1.0")
-    p.add_argument("--lambda-r", type=float, default=None, help="OFT rotation weight, default 1.0")
-    p.add_argument("--lambda-g", type=float, default=None, help="OFT gripper weight, default 1.0")
-    p.add_argument("--support", choices=("bins", "vocab"), default=None,
-                   help="OpenVLA KL over the 256 action bins (default) or the whole vocabulary")
-    p.add_argument("--views", type=int, nargs="+", default=None, help="train only these estimator views")
-    p.add_argument("--reduction", type=int, default=16)
-    p.add_argument("--n-spatial", type=int, default=2)
-    p.add_argument("--n-mixing", type=int, default=2)
-    p.add_argument("--bound", type=float, default=1.0)
-    p.add_argument("--save-every", type=int, default=0)
-    p.add_argument("--log-every", type=int, default=1)
+    add_arguments(p.add_argument_group("objective"), Objective, unset=True)
+    add_arguments(p.add_argument_group("architecture (new runs)"), EstimatorConfig, only=ARCHITECTURE)
     p.add_argument("--log-file", help="append one JSON line per step")
-    p.add_argument("--seed", type=int, default=0)
     p.add_argument("--cpu", action="store_true", help="train on CPU even if a GPU is present")
     p.add_argument("--no-progress", action="store_true")
     return p
@@ -312,9 +304,7 @@ def _objective(args: argparse.Namespace, target: Target, previous: dict | None) 
     """Flags given override the checkpoint's objective (on resume) or the paper's defaults."""
     mag = (3e-4, 5e-4)[: target.views] if is_continuous(target.model) else (0.01,)
     base = dict(previous) if previous else {"lambda_mag": mag}
-    flags = {"lambda_act": args.lambda_act, "lambda_mag": args.lambda_mag, "lambda_p": args.lambda_p,
-             "lambda_r": args.lambda_r, "lambda_g": args.lambda_g, "support": args.support}
-    base.update({k: v for k, v in flags.items() if v is not None})
+    base.update(given(Objective, args))
     base["lambda_mag"] = tuple(base["lambda_mag"])
     return Objective(**base)
 
@@ -335,13 +325,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         if optim_state is None and acc.is_main_process:
             print(f"note: no optimizer state at {candidate}; resuming with a fresh AdamW state", file=sys.stderr)
     else:
-        estimator = JNDEstimator(target.estimator_config(reduction=args.reduction, n_spatial=args.n_spatial,
-                                                         n_mixing=args.n_mixing, bound=args.bound))
+        set_seed(args.seed)  # a reproducible initialisation, whatever loading the target drew
+        estimator = JNDEstimator(target.estimator_config(**{k: getattr(args, k) for k in ARCHITECTURE}))
     objective = _objective(args, target, estimator.config.training.get("objective") if args.resume else None)
-    config = TrainConfig(steps=args.steps, batch_size=args.batch_size, lr=args.lr, weight_decay=args.weight_decay,
-                         grad_clip=args.grad_clip, objective=objective,
-                         views=tuple(args.views) if args.views else None, log_every=args.log_every,
-                         save_every=args.save_every, seed=args.seed)
+    config = from_args(TrainConfig, args, objective=objective)
     if start >= config.steps:
         raise JNDPatchError(f"{args.resume} is already at step {start}; pass --steps > {start} to continue")
     data = ShardDataset(args.data, shuffle=True, seed=args.seed + start, loop=True,

@@ -1,4 +1,4 @@
-"""Roll out a policy in LIBERO and store what it saw as observation shards: ``python -m jnd_patch.estimators.collect``.
+"""Roll out a policy in LIBERO and store what it saw as observation shards: ``python -m jnd_patch.training.collect``.
 
 Each model query of ``jnd_patch.libero.run_episode`` (the public evaluation loop: seeds,
 wait steps, image preprocessing, action chunking) is written as one observation: the frames
@@ -66,7 +66,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from ..adapters import load_policy
     from ..libero import load_tasks
 
-    p = argparse.ArgumentParser(prog="python -m jnd_patch.estimators.collect", description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(prog="python -m jnd_patch.training.collect", description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True, help="tiny, tiny-oft, or a hub id / local checkpoint")
     p.add_argument("--suite", required=True, help="libero_spatial, libero_object, libero_goal or libero_10")
     p.add_argument("--task-ids", type=int, nargs="+", default=None, help="task ids (default: all)")

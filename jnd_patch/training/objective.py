@@ -29,31 +29,39 @@ from __future__ import annotations
 
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 
 import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..cli import flag
 from ..errors import JNDPatchError
-from ..tiny import ACTION_DIM, N_BINS, with_empty_token
-from .model import JNDEstimator, token_scores
+from ..estimators.model import JNDEstimator, token_scores
+from ..openvla import ACTION_DIM, ACTION_TOKEN_END, ACTION_TOKEN_START, with_empty_token
 
-ACTION_TOKEN_END = 32000  # OpenVLA: token id = 32000 - digitize(a), so the bins are ids 31744..31999
-ACTION_TOKEN_START = ACTION_TOKEN_END - N_BINS
 SUPPORTS = ("bins", "vocab")
+PERTURBATIONS = ("direct", "noise")
 
 
 @dataclass(frozen=True)
 class Objective:
     """Loss weights. ``lambda_mag`` holds one value per estimator view (one value is broadcast)."""
 
-    lambda_act: float = 1.0
-    lambda_mag: tuple[float, ...] = (0.01,)
-    support: str = "bins"
-    lambda_p: float = 1.0
-    lambda_r: float = 1.0
-    lambda_g: float = 1.0
+    lambda_act: float = field(default=1.0, metadata=flag(type=float, help="weight of D_act"))
+    lambda_mag: tuple[float, ...] = field(default=(0.01,), metadata=flag(
+        nargs="+", type=float, help="one value, or one per view (primary first); default 0.01 (OpenVLA) / "
+        "3e-4 5e-4 (OFT)"))
+    support: str = field(default="bins", metadata=flag(
+        choices=SUPPORTS, help="OpenVLA KL over the 256 action bins or the whole vocabulary"))
+    lambda_p: float = field(default=1.0, metadata=flag(type=float, help="OFT translation weight"))
+    lambda_r: float = field(default=1.0, metadata=flag(type=float, help="OFT rotation weight"))
+    lambda_g: float = field(default=1.0, metadata=flag(type=float, help="OFT gripper weight"))
+    # "direct": G(f) is the perturbation (the paper). "noise": G(f) scales fresh Gaussian noise, so the
+    # tolerance must hold in every direction, as it must for stale K/V or pruning, which change a token
+    # arbitrarily; with "direct" the estimator can grow ||G|| along directions the action ignores.
+    perturbation: str = field(default="direct", metadata=flag(
+        choices=PERTURBATIONS, help="direct: G(f) is the perturbation (paper); noise: G(f) * N(0, 1)"))
 
     def __post_init__(self) -> None:
         mag = self.lambda_mag
@@ -65,6 +73,8 @@ class Objective:
             raise JNDPatchError("lambda_p, lambda_r and lambda_g must be >= 0")
         if self.support not in SUPPORTS:
             raise JNDPatchError(f"unknown KL support {self.support!r}; use one of {SUPPORTS}")
+        if self.perturbation not in PERTURBATIONS:
+            raise JNDPatchError(f"unknown perturbation {self.perturbation!r}; use one of {PERTURBATIONS}")
 
     def lambda_mag_for(self, view: int, views: int) -> float:
         if len(self.lambda_mag) == 1:
@@ -264,11 +274,13 @@ def jnd_loss(vla: nn.Module, estimator: nn.Module, inputs: PolicyInputs, objecti
     param = next(bare.parameters())
     feats = feats.to(param.device)
     delta = estimator(feats)  # one estimator forward per observation (one DDP forward per backward)
+    # E||delta * eps|| ~ ||delta|| for eps ~ N(0, 1): the magnitude term and the scores stay ||delta||
+    applied = delta * torch.randn_like(delta) if objective.perturbation == "noise" else delta
     loss = delta.new_zeros(())
     d_act, mags = {}, {}
     for v in views:
         mask = view_mask(bare, v, delta)
-        perturbed = resp.run_perturbed((delta * mask).to(resp.features.device))
+        perturbed = resp.run_perturbed((applied * mask).to(resp.features.device))
         d = resp.distance(perturbed, objective)
         lo, hi = v * cfg.tokens_per_view, (v + 1) * cfg.tokens_per_view
         m = magnitude(delta[:, lo:hi])

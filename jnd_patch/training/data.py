@@ -27,8 +27,10 @@ from torch.utils.data import IterableDataset, get_worker_info
 from ..errors import JNDPatchError
 
 FRAME_SIZE = 224
-FORMAT_KEY = "jnd_patch.format"
-FORMAT = "observations/1"
+# Each jnd-patch container has its own metadata key (estimator files: "jnd_patch.format").
+FORMAT_KEY = "jnd_patch.observations"
+FORMAT = "1"
+LEGACY_FORMAT = ("jnd_patch.format", "observations/1")  # shards written before the key was split off
 SHARD_GLOB = "*.safetensors"
 LIBERO_VIEWS = ("agentview_rgb", "eye_in_hand_rgb")  # primary, wrist
 
@@ -137,7 +139,7 @@ def list_shards(source: str | os.PathLike | Sequence[str | os.PathLike]) -> list
             raise JNDPatchError(f"observation shards: {p} is neither a directory nor a file")
     if not paths:
         raise JNDPatchError(f"no observation shards ({SHARD_GLOB}) in {[os.fspath(s) for s in source]}; "
-                            "write them with `python -m jnd_patch.estimators.collect` or convert_libero_hdf5")
+                            "write them with `python -m jnd_patch.training.collect` or convert_libero_hdf5")
     return paths
 
 
@@ -147,7 +149,7 @@ def _open_meta(path: Path) -> dict:
             meta = f.metadata() or {}
     except (SafetensorError, OSError, ValueError) as exc:
         raise JNDPatchError(f"{path} is not a readable safetensors shard ({exc})") from exc
-    if meta.get(FORMAT_KEY) != FORMAT:
+    if meta.get(FORMAT_KEY) != FORMAT and meta.get(LEGACY_FORMAT[0]) != LEGACY_FORMAT[1]:
         raise JNDPatchError(f"{path} is not a jnd-patch observation shard (metadata lacks {FORMAT_KEY}={FORMAT})")
     return meta
 
