@@ -223,6 +223,25 @@ def test_one_step_changes_only_the_estimator(shards):
     assert changed and "views.0.head.weight" in changed
 
 
+def test_a_step_is_the_mean_gradient_of_its_batch():
+    """batch_size observations -> one AdamW step on their mean gradient, clipped once (accelerate's
+    ``accumulate``); catches stepping per observation, a missing 1 / batch_size, clipping per sample."""
+    target = small_target()
+    samples = [ObservationSample(synthetic_frames(1, seed=s)[0], "open the drawer", None, 0, s) for s in (3, 4, 5)]
+    config = TrainConfig(steps=1, batch_size=3, lr=1e-2, grad_clip=0.05, objective=Objective(lambda_mag=0.01))
+    est = fresh_estimator(target)
+    ref = fresh_estimator(target)
+    train(target, iter(samples), est, config, progress=False)
+    vla = target.model.requires_grad_(False)
+    opt = torch.optim.AdamW(ref.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    for sample in samples:
+        (jnd_loss(vla, ref, target.inputs(sample), config.objective).loss / 3).backward()
+    torch.nn.utils.clip_grad_norm_(ref.parameters(), config.grad_clip)
+    opt.step()
+    for (name, got), want in zip(est.state_dict().items(), ref.state_dict().values(), strict=True):
+        assert torch.allclose(got, want, atol=1e-6), name
+
+
 def test_short_run_lowers_loss_raises_magnitude(shards, tmp_path):
     target = small_target()
     est = fresh_estimator(target)

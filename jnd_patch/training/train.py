@@ -17,7 +17,6 @@ import os
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
-from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -199,6 +198,7 @@ def train(target: Target, data: Iterable[ObservationSample], estimator: JNDEstim
     Only the estimator's parameters are optimised; ``target.model`` is frozen in place.
     """
     acc = accelerator or _accelerator(cpu=not torch.cuda.is_available())
+    acc.gradient_accumulation_steps = config.batch_size  # one observation per forward, one step per batch
     set_seed(config.seed + start_step)
     vla = prepare_vla(target.model, acc.device)
     estimator = estimator.to(acc.device, torch.float32).train()
@@ -218,12 +218,15 @@ def train(target: Target, data: Iterable[ObservationSample], estimator: JNDEstim
         for step in range(start_step + 1, config.steps + 1):
             t0 = time.perf_counter()
             sums: dict[str, float] = {}
-            for i, sample in enumerate(next(batches)):
-                sync = i == config.batch_size - 1
-                with nullcontext() if sync else acc.no_sync(wrapped):
+            for sample in next(batches):
+                with acc.accumulate(wrapped):  # gradients sync, and the optimizer steps, on the batch's last one
                     terms = jnd_loss(vla, wrapped, _to(target.inputs(sample), vla), config.objective,
                                      config.views, config_of=bare)
-                    acc.backward(terms.loss / config.batch_size)
+                    acc.backward(terms.loss)  # accelerate divides by gradient_accumulation_steps
+                    if acc.sync_gradients and config.grad_clip > 0:
+                        acc.clip_grad_norm_(wrapped.parameters(), config.grad_clip)
+                    opt.step()
+                    opt.zero_grad(set_to_none=True)
                 row = {"loss": float(terms.loss.detach()), "d_act": sum(terms.d_act.values()),
                        "M": sum(terms.magnitude.values()) / len(terms.magnitude),
                        "score_abs": terms.score_abs, "score_rel": terms.score_rel}
@@ -231,10 +234,6 @@ def train(target: Target, data: Iterable[ObservationSample], estimator: JNDEstim
                     row[f"d_act_view{v}"], row[f"M_view{v}"] = terms.d_act[v], terms.magnitude[v]
                 for k, v in row.items():
                     sums[k] = sums.get(k, 0.0) + v / config.batch_size
-            if config.grad_clip > 0:
-                acc.clip_grad_norm_(wrapped.parameters(), config.grad_clip)
-            opt.step()
-            opt.zero_grad(set_to_none=True)
             keys = sorted(sums)
             means = acc.reduce(torch.tensor([sums[k] for k in keys], device=acc.device), reduction="mean")
             entry = {"step": step, **{k: float(v) for k, v in zip(keys, means.tolist(), strict=True)},
