@@ -15,7 +15,7 @@ Without ``--estimator`` a freshly initialised one is used and the sheet says so.
 Frames: ``--images`` (files, ``views`` consecutive files per observation, resized to 224 px
 as they are), ``--hdf5`` (a LIBERO demonstration; rotated and resized like the evaluation),
 or by default the tiny model's synthetic moving-object frames. Pixel values are built with
-OpenVLA's normalisation (``jnd_patch.tiny.frames_to_pixel_values``, the processor's at 224 px).
+OpenVLA's normalisation (``jnd_patch.openvla.frames_to_pixel_values``, the processor's at 224 px).
 """
 
 from __future__ import annotations
