@@ -71,7 +71,11 @@ class PatchHandle:
                 "jnd_patch.remove(model) (or handle.remove()) before applying again"
             )
         self._attached = Attachments()
-        self._install()
+        try:
+            self._install()
+        except BaseException:  # a half-installed patch would be unknown to remove(): undo what went on
+            self._attached.remove()
+            raise
         _PATCHED[model] = _PATCHED[self.decoder] = self
 
     # ---- public API -------------------------------------------------------------------

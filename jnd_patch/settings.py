@@ -12,7 +12,7 @@ from typing import Any
 
 from .errors import SettingsError, check_bool, check_int, check_real, check_str, describe
 from .layout import REFERENCE_DEPTH
-from .paradigms import PARADIGMS, BudgetedPruning, JNDThresholdReuse
+from .paradigms import PARADIGMS, BudgetedPruning
 from .rankers import RANKERS, Ranker
 
 SCHEDULES = ("vla_cache", "uniform")
@@ -112,7 +112,7 @@ class PatchSettings:
             return tuple(check_int(name, v) for v in values)
         hint = (f" (with scale_layers=True indices are layers of the {REFERENCE_DEPTH}-layer reference, scaled to "
                 "the model; pass scale_layers=False to give this model's own indices)")
-        return tuple(check_int(name, check_int(name, v), 1, REFERENCE_DEPTH - 1, hint=hint) for v in values)
+        return tuple(check_int(name, v, 1, REFERENCE_DEPTH - 1, hint=hint) for v in values)
 
     @property
     def ranker_name(self) -> str:
@@ -122,10 +122,6 @@ class PatchSettings:
     @property
     def pruning(self) -> bool:
         return self.policy in BudgetedPruning.policies
-
-    @property
-    def threshold(self) -> bool:
-        return self.policy in JNDThresholdReuse.policies
 
 
 def _positive_real(name: str, value: Any, hint: str) -> float:

@@ -104,16 +104,6 @@ class EpisodeState:
                 self.action_history = [*self.action_history, mean.detach()][-window:]
         self.action_sum, self.action_count = None, 0
 
-    def has_history(self, pruning: bool, features: bool = False) -> bool:
-        """Whether a step can compress: the previous step left what the policy reads."""
-        if self.prev_frames is None:
-            return False
-        if pruning:
-            return self.prev_action_attention is not None
-        if features and self.prev_features is None:
-            return False
-        return self.prev_attention is not None and bool(self.kv)
-
 
 @dataclass
 class ForwardRecord:

@@ -231,7 +231,13 @@ def test_a_step_is_the_mean_gradient_of_its_batch():
     config = TrainConfig(steps=1, batch_size=3, lr=1e-2, grad_clip=0.05, objective=Objective(lambda_mag=0.01))
     est = fresh_estimator(target)
     ref = fresh_estimator(target)
-    train(target, iter(samples), est, config, progress=False)
+    from accelerate import Accelerator
+
+    acc = Accelerator(cpu=True)  # reused: an earlier run of 2 observations must not shift the batch
+    train(target, iter(samples[:2]), fresh_estimator(target, seed=7), TrainConfig(steps=1, batch_size=2),
+          accelerator=acc, progress=False)
+    train(target, iter(samples), est, config, accelerator=acc, progress=False)
+    assert acc.gradient_accumulation_steps == 1  # the caller's setting is given back
     vla = target.model.requires_grad_(False)
     opt = torch.optim.AdamW(ref.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     for sample in samples:

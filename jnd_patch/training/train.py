@@ -198,10 +198,14 @@ def train(target: Target, data: Iterable[ObservationSample], estimator: JNDEstim
     Only the estimator's parameters are optimised; ``target.model`` is frozen in place.
     """
     acc = accelerator or _accelerator(cpu=not torch.cuda.is_available())
-    acc.gradient_accumulation_steps = config.batch_size  # one observation per forward, one step per batch
+    # one observation per forward, one optimizer step per batch; a caller's accelerator gets its
+    # setting back, and its call count restarts so batch boundaries line up even after another run
+    caller_steps = acc.gradient_accumulation_steps
+    acc.gradient_accumulation_steps, acc.step = config.batch_size, 0
     set_seed(config.seed + start_step)
     vla = prepare_vla(target.model, acc.device)
     estimator = estimator.to(acc.device, torch.float32).train()
+    estimator.zero_grad(set_to_none=True)  # nothing left over from an interrupted run
     bare = estimator
     opt = torch.optim.AdamW(estimator.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     if optimizer_state is not None:
@@ -257,6 +261,8 @@ def train(target: Target, data: Iterable[ObservationSample], estimator: JNDEstim
         bar.close()
         if log is not None:
             log.close()
+        bare.zero_grad(set_to_none=True)
+        acc.gradient_accumulation_steps = caller_steps
     bare.eval()
     return history
 
