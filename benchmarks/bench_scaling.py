@@ -56,7 +56,7 @@ def run_config(views: int, layers: int, args: argparse.Namespace) -> list[dict[s
     for name, m in results.items():
         held = int(m.get("store_layers", 0))
         rows.append({"visual": 256 * views, "layers": layers, "seq": seq, "setting": name, **m,
-                     "expected": expected_store_bytes(bench, held, torch.float32) if held else 0})
+                     "expected": expected_store_bytes(bench, held, torch.float32, seq) if held else 0})
     return rows
 
 

@@ -132,7 +132,7 @@ def prefill_table(results: dict[str, dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
-def action_table(results: dict[str, dict[str, Any]], bench: Bench, dtype: torch.dtype) -> str:
+def action_table(results: dict[str, dict[str, Any]], bench: Bench, dtype: torch.dtype, seq: int) -> str:
     per_call = OFT_ACTIONS_PER_CALL if bench.layout == "oft" else 1
     cuda = bench.device.type == "cuda"
     lines = ["| setting | per-action ms | / vanilla | control Hz | decode ms (6 steps) patched / oracle "
@@ -141,7 +141,7 @@ def action_table(results: dict[str, dict[str, Any]], bench: Bench, dtype: torch.
              "|---|---|---|---|---|---|---|---|" + ("---|" if cuda else "")]
     for name, m in results.items():
         layers = int(m.get("store_layers", 0))
-        expected = expected_store_bytes(bench, layers, dtype) if layers else 0
+        expected = expected_store_bytes(bench, layers, dtype, seq) if layers else 0
         decode = f"{_ms(m['decode'])} / {_ms(m['oracle_decode'])}" if bench.layout == "openvla" else "-"
         peak = f" {m['peak'] / 2**20:.0f} |" if cuda else ""
         lines.append(f"| {name} | {_ms(m['action'])} | {m['action_ratio']:.3f} "
@@ -178,7 +178,7 @@ def run_layout(layout: str, args: argparse.Namespace) -> dict[str, Any]:
     seq = int(bench.embeds(bench.frames[0]).shape[1])
     print(describe(bench, args, seq) + "\n")
     print(prefill_table(results) + "\n")
-    print(action_table(results, bench, dtype) + "\n")
+    print(action_table(results, bench, dtype, seq) + "\n")
     paper = paper_table(layout, results) if args.full_size else ""
     if paper:
         print("Paper (its GPU, real checkpoints, per action generation) against this run:\n\n" + paper + "\n")

@@ -261,13 +261,16 @@ def store_tensors(state: Any) -> list[torch.Tensor]:
     return [t for kv in state.kv.values() for t in kv] + [state.final_visual]
 
 
-def expected_store_bytes(bench: Bench, layers: int, dtype: torch.dtype) -> int:
-    """2 x layers x visual tokens x kv width x bytes (+ the last-layer visual outputs)."""
+def expected_store_bytes(bench: Bench, layers: int, dtype: torch.dtype, seq_len: int) -> int:
+    """(2 x layers x kv width + hidden) x prefill tokens x bytes.
+
+    The store keeps each layer's full-length K/V (the layout the merge writes into) and the
+    last layer's output, of which the visual rows are read.
+    """
     size = bench.size
     kv_width = (size.kv_heads or size.heads) * size.head_dim
-    n_vis = 256 * bench.views
     itemsize = torch.empty(0, dtype=dtype).element_size()
-    return (2 * layers * n_vis * kv_width + n_vis * size.hidden) * itemsize
+    return (2 * layers * kv_width + size.hidden) * seq_len * itemsize
 
 
 # ---- one control step -------------------------------------------------------------------------

@@ -28,7 +28,7 @@ PLAN_TENSORS = "planner: plan tensors (drop idx, masks, RoPE slices)"
 SELECTION = "selection: order, guard, budgets"
 PARTS = {  # jnd-patch function -> part
     "_record": "attention recording (entropy, protection, ranker rows)",
-    "_scatter_stale": "K/V merge (stale + fresh -> full length)",
+    "_merge_stale": "K/V merge (fresh rows into the stored full-length K/V)",
     "_restore_layout": "restore full-length layout",
     "scores": "selection: scores (estimator / ranker)",
     "candidates": "selection: candidates (similarity, stable, protected)",

@@ -155,24 +155,37 @@ def entropy_schedule(entropies: torch.Tensor, controlled: list[int], growth: flo
     return (w / w[-1]).tolist()
 
 
-def attention_probs(
-    q: torch.Tensor, k: torch.Tensor, q_pos: torch.Tensor, causal: bool, scale: float | None = None
-) -> torch.Tensor:
-    """Softmax attention of query rows (H, t, hd) over keys (H, L, hd) at absolute positions.
+def causal_bias(q_pos: torch.Tensor, key_len: int) -> torch.Tensor:
+    """(t, key_len) additive causal mask (0 / -inf) for query rows at absolute positions ``q_pos``.
 
+    Built once per forward for rows recorded at many layers (``StepPlan.text_bias``).
+    """
+    key_pos = torch.arange(key_len, device=q_pos.device)
+    return torch.zeros(q_pos.numel(), key_len, device=q_pos.device).masked_fill_(
+        key_pos[None, :] > q_pos[:, None], float("-inf"))
+
+
+def attention_probs(
+    q: torch.Tensor, k: torch.Tensor, bias: torch.Tensor | None, scale: float | None = None
+) -> torch.Tensor:
+    """Softmax attention of query rows (H, t, hd) over keys (H, L, hd), in float32.
+
+    ``bias``: additive (t, L) mask (``causal_bias``; None: every row sees every key).
     ``scale``: the module's factor on ``q @ k^T`` (None: ``1/sqrt(hd)``), so the recorded rows
     are the attention the model computes.
     """
-    logits = q.float() @ k.float().transpose(-1, -2)
-    logits = logits / math.sqrt(q.shape[-1]) if scale is None else logits * scale
-    if causal:
-        key_pos = torch.arange(k.shape[-2], device=k.device)
-        logits = logits.masked_fill(key_pos[None, None, :] > q_pos[None, :, None], float("-inf"))
-    return logits.softmax(dim=-1)
+    scale = 1 / math.sqrt(q.shape[-1]) if scale is None else scale
+    kt = k.float().transpose(-1, -2)
+    if bias is None:
+        return (q.float() @ kt).mul_(scale).softmax(dim=-1)
+    return torch.baddbmm(bias, q.float(), kt, alpha=scale).softmax(dim=-1)
 
 
 def mean_entropy(probs: torch.Tensor) -> torch.Tensor:
-    """Mean over heads and rows of the entropy of attention rows (H, t, L)."""
+    """Mean over heads and rows of the entropy of attention rows (H, t, L) (0 log 0 = 0).
+
+    ``p log(p + eps)`` rather than ``torch.special.entr``: 3x faster on CPU at these sizes.
+    """
     return -(probs * torch.log(probs + 1e-10)).sum(-1).mean()
 
 
@@ -185,7 +198,8 @@ def mean_attention(q: torch.Tensor, k: torch.Tensor, q_pos: torch.Tensor, causal
     total = q.new_zeros(k.shape[-2], dtype=torch.float32)
     for start in range(0, q.shape[-2], chunk):
         rows = slice(start, start + chunk)
-        total += attention_probs(q[:, rows], k, q_pos[rows], causal, scale).mean(dim=0).sum(dim=0)
+        bias = causal_bias(q_pos[rows], k.shape[-2]) if causal else None
+        total += attention_probs(q[:, rows], k, bias, scale).mean(dim=0).sum(dim=0)
     return total / max(1, q.shape[-2])
 
 

@@ -8,6 +8,8 @@ from typing import Any
 
 import torch
 
+from .selection import causal_bias
+
 
 @dataclass
 class StepReport:
@@ -174,6 +176,8 @@ class StepPlan:
     mask: dict[int, torch.Tensor | None] = field(default_factory=dict)
     pruned: torch.Tensor | None = None  # visual indices removed from prune_layer on
     prune_layer: int = -1
+    text_bias: torch.Tensor | None = None  # causal_bias of the text rows over all keys (causal prefill)
+    action_bias: torch.Tensor | None = None  # ... of the action rows over all keys
     stale_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # previous step's
     stale_final: torch.Tensor | None = None  # previous step's last-layer visual output
     deferred: DeferredSelection | None = None
@@ -188,6 +192,10 @@ class StepPlan:
         """An uncompressed prefill plan skeleton; the paradigm fills its layers (``paradigms``)."""
         plan = cls(first_layer=first_layer, last_layer=num_layers - 1, **inputs)
         plan.positions = torch.arange(plan.seq_len, device=device)
+        if plan.causal:  # the rows recorded at many layers see the same keys there: one mask per forward
+            plan.text_bias = causal_bias(plan.text_pos, plan.seq_len)
+            if plan.action_pos is not None:
+                plan.action_bias = causal_bias(plan.action_pos, plan.seq_len)
         return plan
 
     def layer_rope(self, idx: int, position_embeddings: tuple[torch.Tensor, torch.Tensor] | None
@@ -225,6 +233,8 @@ class StepPlan:
             plan.mask[i] = keys[None, :] <= positions[:, None] if plan.causal and n > 1 else None
             if i < context.prune_layer:
                 plan.action_row_index[i] = rows
+        if plan.causal and n > 1:
+            plan.action_bias = causal_bias(positions, full_keys.numel())
         return plan
 
     def tokens_per_layer(self, num_layers: int) -> list[int]:

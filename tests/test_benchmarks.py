@@ -58,12 +58,12 @@ def test_profile_attributes_the_plugin_parts(speed_run):
     assert set(profiles) == {"strict_guarded 0.8 jnd", "strict_guarded 0.8 fastv", "budgeted 0.875 jnd",
                              "budgeted 0.875 fastv"}
     reuse = profiles["strict_guarded 0.8 jnd"]["patched"].ms
-    assert reuse["K/V merge (stale + fresh -> full length)"] > 0
+    assert reuse["K/V merge (fresh rows into the stored full-length K/V)"] > 0
     assert reuse["attention recording (entropy, protection, ranker rows)"] > 0
     assert reuse["selection: scores (estimator / ranker)"] > 0
     deferred = "of which selection inside the forward (attention rankers)"
     assert profiles["strict_guarded 0.8 fastv"]["patched"].ms[deferred] > 0
-    assert "K/V merge (stale + fresh -> full length)" not in profiles["budgeted 0.875 jnd"]["patched"].ms
+    assert "K/V merge (fresh rows into the stored full-length K/V)" not in profiles["budgeted 0.875 jnd"]["patched"].ms
     for p in profiles.values():
         oracle = p["oracle"].ms
         assert oracle["layer math: matmul (linear)"] > 0 and oracle["total"] > 0
@@ -126,7 +126,7 @@ def test_scaling_sweeps_tokens_and_depth(bench_modules, capsys):
     for r in rows:
         assert r["efficiency_keys"] > 0
         if r["setting"].startswith("strict_guarded"):
-            assert r["store"] >= r["expected"] > 0  # measured; views of full-length K/V may keep more alive
+            assert r["store"] == r["expected"] > 0  # bytes of the storages kept alive == the formula
         else:
             assert r["store"] == 0
     assert "| 512 | 2 | 538 |" in capsys.readouterr().out

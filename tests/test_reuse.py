@@ -11,7 +11,7 @@ from jnd_patch import selection as sel
 from jnd_patch.flops import prefill_flops
 from jnd_patch.hooks import compat
 from jnd_patch.openvla import frames_to_pixel_values
-from jnd_patch.tiny import TinyOpenVLA, tiny_llama_config
+from jnd_patch.tiny import TinyOpenVLA, prompt_ids, tiny_llama_config
 
 ATOL = 1e-5
 
@@ -358,3 +358,17 @@ def test_reset_seed_restarts_the_random_order(vla, ids, frames, estimator):
             run(vla, ids, frames[1])
             picks.append(handle.last_step.selected)
     assert torch.equal(picks[0], picks[2]) and not torch.equal(picks[0], picks[1])
+
+
+def test_a_new_prompt_length_carries_only_the_visual_rows_over(vla, ids, frames, estimator):
+    """The store is full-length; a prompt of another length reuses its visual rows only. Visual
+    tokens precede the prompt in a causal model, so with an unchanged frame the step is exact."""
+    longer = prompt_ids(27, seed=3)
+    expect = run(vla, longer, frames[0])
+    with jnd_patch.apply(vla, estimator, ratio=0.8) as handle:
+        run(vla, ids, frames[0])
+        first_len = next(iter(handle.state.kv.values()))[0].shape[2]
+        tok, log = run(vla, longer, frames[0])
+        assert max(handle.last_step.reused.values()) == round(0.8 * 256)
+        assert next(iter(handle.state.kv.values()))[0].shape[2] == first_len + 7  # the store follows the prompt
+    assert torch.equal(tok, expect[0]) and torch.allclose(log, expect[1], atol=ATOL)

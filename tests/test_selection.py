@@ -1,3 +1,5 @@
+import math
+
 import pytest
 import torch
 
@@ -85,10 +87,26 @@ def test_entropy_schedule():
 def test_attention_probs_causal():
     q = torch.randn(2, 3, 8)
     k = torch.randn(2, 5, 8)
-    p = sel.attention_probs(q, k, torch.tensor([0, 2, 4]), causal=True)
+    pos = torch.tensor([0, 2, 4])
+    p = sel.attention_probs(q, k, sel.causal_bias(pos, 5))
     assert torch.allclose(p.sum(-1), torch.ones(2, 3))
     assert p[:, 0, 1:].abs().max() == 0 and p[:, 1, 3:].abs().max() == 0
     assert p[:, 2].min() > 0
+    # the rows a query may see are softmax(q k^T / sqrt(hd)) over exactly those keys; the module's scale wins
+    for scale, factor in ((None, 8 ** -0.5), (0.3, 0.3)):
+        p = sel.attention_probs(q, k, sel.causal_bias(pos, 5), scale)
+        for row, last in enumerate(pos.tolist()):
+            expect = (q[:, row : row + 1] @ k[:, : last + 1].transpose(-1, -2) * factor).softmax(-1)[:, 0]
+            assert torch.allclose(p[:, row, : last + 1], expect, atol=1e-6)
+    assert torch.allclose(sel.attention_probs(q, k, None), (q @ k.transpose(-1, -2) / 8 ** 0.5).softmax(-1),
+                          atol=1e-6)
+
+
+def test_mean_entropy_counts_masked_keys_as_zero():
+    probs = torch.tensor([[[0.5, 0.5, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0]]])  # (H=1, t=2, L=4)
+    assert float(sel.mean_entropy(probs)) == pytest.approx(math.log(2) / 2)
+    uniform = torch.full((3, 2, 8), 1 / 8)
+    assert float(sel.mean_entropy(uniform)) == pytest.approx(math.log(8))
 
 
 def test_prune_order_is_eq_12():
@@ -110,7 +128,7 @@ def test_mean_attention_is_the_row_mean_of_the_full_map_in_any_chunking():
     g = torch.Generator().manual_seed(0)
     q, k = torch.randn(2, 7, 4, generator=g), torch.randn(2, 7, 4, generator=g)
     pos = torch.arange(7)
-    full = sel.attention_probs(q, k, pos, causal=True).mean(dim=(0, 1))
+    full = sel.attention_probs(q, k, sel.causal_bias(pos, 7)).mean(dim=(0, 1))
     for chunk in (1, 3, 7, 100):
         assert torch.allclose(sel.mean_attention(q, k, pos, causal=True, chunk=chunk), full, atol=1e-6)
     assert float(sel.mean_attention(q, k, pos, causal=False).sum()) == pytest.approx(1.0)

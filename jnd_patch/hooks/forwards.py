@@ -112,15 +112,19 @@ def _restore_layout(plan: StepPlan, hidden: torch.Tensor) -> torch.Tensor:
     return hidden
 
 
-def _scatter_stale(fresh: torch.Tensor, stale: torch.Tensor, plan: StepPlan, idx: int) -> torch.Tensor:
-    """(B, KV, n, hd) fresh states at kept positions + stale visual states -> (B, KV, L, hd)."""
-    reused = plan.reused[idx]
-    if not reused.numel():
-        return fresh
-    full = fresh.new_empty(fresh.shape[0], fresh.shape[1], plan.seq_len, fresh.shape[-1])
-    full.index_copy_(2, plan.kept[idx], fresh)
-    full.index_copy_(2, plan.vis_start + reused, stale.index_select(2, reused).to(fresh.dtype))
-    return full
+def _merge_stale(fresh: torch.Tensor, stale: torch.Tensor, plan: StepPlan, idx: int) -> torch.Tensor:
+    """(B, KV, n, hd) fresh states at the kept positions over the previous step's (B, KV, L, hd).
+
+    The store keeps each layer's full-length K/V, so the merge is one out-of-place row copy:
+    every position is kept (fresh) or reused (stale). A prompt of another length keeps only
+    the visual rows, whose positions the layout fixes.
+    """
+    if stale.shape[2] != plan.seq_len:
+        vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
+        base = fresh.new_zeros(fresh.shape[0], fresh.shape[1], plan.seq_len, fresh.shape[-1])
+        base[:, :, vis] = stale[:, :, vis]
+        stale = base
+    return stale.to(fresh.dtype).index_copy(2, plan.kept[idx], fresh)
 
 
 def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, x: torch.Tensor, kwargs: dict) -> tuple:
@@ -128,17 +132,16 @@ def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, x: torch.Tensor, 
     b, n, _ = x.shape
     hd = attn.head_dim
     cache = compat.find_cache(kwargs)
-    rope = kwargs.get("position_embeddings")
     q = attn.q_proj(x).view(b, n, -1, hd).transpose(1, 2)
     k = attn.k_proj(x).view(b, n, -1, hd).transpose(1, 2)
     v = attn.v_proj(x).view(b, n, -1, hd).transpose(1, 2)
-    q, k = compat.apply_rotary_pos_emb(q, k, *(rope if rope is not None else plan.layer_rope(idx, None)))
+    q, k = compat.apply_rotary_pos_emb(q, k, *kwargs["position_embeddings"])  # _layer_step: this layer's rows
     keys, values = k, v
     if plan.reusing:
-        stale_k, stale_v = plan.stale_kv.get(idx, (None, None))
-        keys, values = _scatter_stale(k, stale_k, plan, idx), _scatter_stale(v, stale_v, plan, idx)
-        vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
-        plan.record.new_kv[idx] = (keys[:, :, vis].detach(), values[:, :, vis].detach())
+        if plan.reused[idx].numel():
+            stale_k, stale_v = plan.stale_kv[idx]
+            keys, values = _merge_stale(k, stale_k, plan, idx), _merge_stale(v, stale_v, plan, idx)
+        plan.record.new_kv[idx] = (keys.detach(), values.detach())  # the store: full length, merge-ready
     if cache is not None:
         keys, values = cache.update(keys, values, idx)
     groups = q.shape[1] // keys.shape[1]
@@ -167,20 +170,20 @@ def _record(plan: StepPlan, idx: int, q: torch.Tensor, keys: torch.Tensor, scale
     entropy = plan.reusing and plan.record_entropy and idx >= plan.entropy_from
     ranker = idx == plan.ranker_layer
     if idx in plan.text_row_index and (protect or entropy or ranker):
-        probs = attention_probs(q[:, plan.text_row_index[idx]], keys, plan.text_pos, plan.causal, scale)
+        probs = attention_probs(q[:, plan.text_row_index[idx]], keys, plan.text_bias, scale)
         if entropy:
             record.entropy[idx] = mean_entropy(probs)
         if protect:
             record.protect_attention = probs.mean(dim=(0, 1))[vis]
         if ranker:
             record.ranker_rows["text_rows"] = probs.mean(dim=0)[:, vis]
-            last = attention_probs(q[:, -1:], keys, kept[-1:], plan.causal, scale)
+            last = attention_probs(q[:, -1:], keys, None, scale)  # the last row sees every key
             record.ranker_rows["last_row"] = last.mean(dim=(0, 1))[vis]
             if plan.record_prefill_row:  # all rows are still present at layer K-1 (K = the first compressed layer)
                 record.ranker_rows["prefill_row"] = mean_attention(q, keys, kept, plan.causal, scale=scale)[vis]
     rows = plan.action_row_index.get(idx)
     if rows is not None and rows.numel():
-        probs = attention_probs(q[:, rows], keys, kept[rows], plan.causal, scale)
+        probs = attention_probs(q[:, rows], keys, plan.action_bias, scale)
         total = probs.mean(dim=0)[:, vis].sum(dim=0)
         record.action_sum = total if record.action_sum is None else record.action_sum + total
         record.action_count += rows.numel()
