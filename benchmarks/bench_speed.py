@@ -190,7 +190,8 @@ def run_layout(layout: str, args: argparse.Namespace) -> dict[str, Any]:
         }
         print(f"torch.profiler (CPU, with Python stacks), median of {args.profile_repeats} prefill(s) per setting "
               "on the last frame pair, patched (oracle):\n")
-        print(profile_table(profiles, "ms") + "\n\n" + profile_table(profiles, "ops") + "\n")
+        timed = {n: (results[n]["decoder"], results["vanilla"]["action"]) for n in profiles}
+        print(profile_table(profiles, "ms", timed) + "\n\n" + profile_table(profiles, "ops") + "\n")
     return out
 
 

@@ -19,7 +19,6 @@ Paired statistics compare two rankers on the same pairs: a two-sided sign test a
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import math
 import statistics
@@ -160,18 +159,6 @@ def vanilla_responses(target, episodes: list[list[ObservationSample]]) -> list[l
     return [[respond(target, s) for s in e] for e in episodes]
 
 
-def view_estimator(estimator, views: Sequence[int] | None):
-    """The per-view estimators of ``views`` as one estimator (``apply`` with ``compress_views`` wants
-    an estimator of exactly the compressed views; a multi-view estimator holds one per view)."""
-    if estimator is None or views is None or len(views) == estimator.config.views:
-        return estimator
-    cfg = dataclasses.replace(estimator.config, views=len(views))
-    out = jnd_patch.JNDEstimator(cfg)
-    for i, v in enumerate(views):
-        out.views[i].load_state_dict(estimator.views[v].state_dict())
-    return out.eval()
-
-
 def constant_estimator(config) -> jnd_patch.JNDEstimator:
     """A control: the same tolerance ``||G(f)|| = bound * sqrt(dim) / 2`` for every token, so a
     JND test on it is a test of the feature change alone."""
@@ -190,8 +177,7 @@ def run(target, episodes, vanilla, setting: Setting, ranker: str, estimator, see
     res = Result(setting, ranker, seeds=len(seeds))
     for seed in seeds:
         m: dict[str, list[float]] = {}
-        est = view_estimator(estimator, setting.kwargs().get("compress_views"))
-        with jnd_patch.apply(target.model, est, policy=setting.policy, ratio=setting.ratio, seed=seed,
+        with jnd_patch.apply(target.model, estimator, policy=setting.policy, ratio=setting.ratio, seed=seed,
                              ranker=ranker, **setting.kwargs()) as handle:
             for e, refs in zip(episodes, vanilla, strict=True):
                 handle.reset()

@@ -177,8 +177,14 @@ def profile_setting(bench: Bench, s: Setting, prev: torch.Tensor, pv: torch.Tens
     return {"patched": median([r[0] for r in runs]), "oracle": median([r[1] for r in runs])}
 
 
-def profile_table(profiles: dict[str, dict[str, Breakdown]], what: str = "ms") -> str:
-    """Markdown: one row per part, one column per setting, ``patched (oracle)``; ``what``: ms or ops."""
+def profile_table(profiles: dict[str, dict[str, Breakdown]], what: str = "ms",
+                  timed: dict[str, tuple[float, float]] | None = None) -> str:
+    """Markdown: one row per part, one column per setting, ``patched (oracle)``; ``what``: ms or ops.
+
+    ``timed``: setting -> (its measured prefill ms, a vanilla action's ms), for the last row: the
+    plugin-only parts' share of the profiled operator time, applied to the unprofiled prefill
+    (the profiler inflates small operators most, so their raw ms would overstate them).
+    """
     names = list(profiles)
     unit = "ms, operator self time" if what == "ms" else "operator calls"
     lines = [f"| part ({unit}) | " + " | ".join(names) + " |", "|---|" + "---|" * len(names)]
@@ -206,4 +212,12 @@ def profile_table(profiles: dict[str, dict[str, Breakdown]], what: str = "ms") -
     lines.append("| all operators: patched − oracle | " + " | ".join(fmt(d) for d in diff) + " |")
     if what == "ms":
         lines.append(row("Python frames' own time (interpreter + tracer) — patched (oracle)", "python", True))
+    if what == "ms" and timed:
+        cells = []
+        for n, x in zip(names, own, strict=True):
+            prefill, action = timed[n]
+            ms = x / max(value(n, "patched", "total"), 1e-9) * prefill
+            cells.append(f"{ms:.1f} ({100 * ms / action:.1f}%)")
+        label = "plugin-only parts in the timed prefill, ms (% of a vanilla action)"
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -44,6 +44,10 @@ class PatchHandle:
         resolved = resolve_model(model, layout)
         self.model, self.decoder, self.layout = model, resolved.decoder, resolved.layout
         self.settings = settings
+        views, n_views = settings.compress_views, self.layout.views
+        if (isinstance(estimator, JNDEstimator) and views is not None and len(views) < n_views
+                and estimator.config.views == n_views and max(views) < n_views):
+            estimator = estimator.select_views(views)  # one estimator per view: keep the compressed views'
         self.estimator = estimator
         paradigm_class = PARADIGMS[settings.policy]
         paradigm_class.check_estimator(estimator)
@@ -173,7 +177,8 @@ class PatchHandle:
             problems.append(f"feature width {config.dim} != model hidden size {hidden}")
         if config.views != views or config.grid != layout.grid:
             problems.append(f"{config.views} view(s) of grid {config.grid} != the {views} compressed view(s) of "
-                            f"grid {layout.grid} (model has {layout.views})")
+                            f"grid {layout.grid} (model has {layout.views}; an estimator of all its views "
+                            "is cut down to compress_views)")
         if layout.backbone != "custom" and config.backbone not in (layout.backbone, "custom"):
             problems.append(f"trained for backbone {config.backbone!r}, model is {layout.backbone!r}")
         if problems:
@@ -343,8 +348,7 @@ class PatchHandle:
         state.step = step + 1
         state.dropped = f"step {step} gave NaN / inf outputs; nothing of it was kept"
         if self.last_step is not None:
-            self.last_step.note = "; ".join(filter(None, [self.last_step.note, state.dropped + ", the next step "
-                                                          "runs in full"]))
+            self.last_step.add_note(state.dropped + ", the next step runs in full")
 
     # ---- planning ---------------------------------------------------------------------
     def _current_frames(self) -> torch.Tensor | None:
@@ -407,9 +411,8 @@ class PatchHandle:
         features = embeds[0, layout.start : layout.end]
         paradigm.start_plan(plan, features)
         history = paradigm.has_history(state)
-        if not history:
-            report.note = "; ".join(filter(None, [report.note, "full computation (no previous step)"]))
         if not (history or paradigm.compresses_without_history()):
+            report.add_note("full computation (no previous step)")
             return plan  # relative_flops stays 1.0
         step = StepInputs(features=features, frames=frames, report=report, history=history)
 

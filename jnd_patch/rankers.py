@@ -224,8 +224,10 @@ class Ranker:
       ``inputs.text_rows`` (the patch then decides at layer K, inside the forward);
     - ``needs_prefill_row``: ``inputs.prefill_row``, layer K-1 attention averaged over ALL rows;
     - ``needs_action_history``: ``inputs.action_guide``, earlier steps' action-to-vision attention
-      (the plugin then also runs the layers before K and the decode steps, to record it);
-    - ``needs_previous_frame``: ``inputs.similarity`` (None on a first step, where it must fall back).
+      (the plugin then also runs the layers before K and the decode steps, to record it).
+
+    ``inputs.similarity`` (the frame-to-frame patch similarity) is always given where a previous
+    frame exists; on a first step it is None and a ranker reading it must fall back.
 
     A ranker that cannot use an input it was given ``None`` for appends a note to ``inputs.notes``
     and falls back; it never returns NaN / inf (``rank`` refuses them).
@@ -236,7 +238,6 @@ class Ranker:
     needs_layer_rows: ClassVar[bool] = False
     needs_prefill_row: ClassVar[bool] = False
     needs_action_history: ClassVar[bool] = False
-    needs_previous_frame: ClassVar[bool] = False
 
     @property
     def needs_attention(self) -> bool:
@@ -299,7 +300,6 @@ class VLACacheRanker(Ranker):
     """
 
     name = "vla_cache"
-    needs_previous_frame = True
 
     def score(self, x: RankInputs) -> torch.Tensor:
         if x.similarity is None:

@@ -41,6 +41,10 @@ class StepReport:
         done = max([self.pruned, *self.reused.values()])
         return done / self.compressible if self.compressible else 0.0
 
+    def add_note(self, *notes: str) -> None:
+        """Append to ``note`` ("; "-separated): no part of the step overwrites what another said."""
+        self.note = "; ".join(filter(None, [self.note, *notes]))
+
 
 @dataclass
 class DecodeContext:

@@ -64,19 +64,6 @@ def test_constant_estimator_gives_every_token_the_same_tolerance(bench):
     assert torch.allclose(scores, torch.full_like(scores, 0.25 * 0.5 * math.sqrt(64)), atol=1e-5)
 
 
-def test_view_estimator_keeps_the_chosen_views_weights(bench):
-    torch.manual_seed(0)
-    cfg = jnd_patch.EstimatorConfig(dim=64, grid=(16, 16), views=2, bound=0.25, backbone="custom")
-    est = jnd_patch.JNDEstimator(cfg).eval()
-    x = torch.randn(1, 512, 64)
-    for v in (0, 1):
-        one = bench["fidelity"].view_estimator(est, (v,))
-        assert one.config.views == 1
-        with torch.no_grad():
-            assert torch.equal(one(x[:, 256 * v:256 * (v + 1)]), est(x)[:, 256 * v:256 * (v + 1)])
-    assert bench["fidelity"].view_estimator(est, None) is est
-
-
 # ---- the scripts end to end -----------------------------------------------------------------
 @pytest.fixture(scope="module")
 def demo_file(tmp_path_factory):

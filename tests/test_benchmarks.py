@@ -71,6 +71,18 @@ def test_profile_attributes_the_plugin_parts(speed_run):
         assert not any(key.startswith(("selection", "planner", "attention recording", "K/V")) for key in oracle)
 
 
+def test_plugin_share_of_an_action_scales_the_profiled_share_to_the_timed_prefill(bench_modules, speed_run):
+    sp = importlib.import_module("speed_profile")
+    profiles = {"strict_guarded 0.8 jnd": speed_run["profiles"]["strict_guarded 0.8 jnd"]}
+    patched = profiles["strict_guarded 0.8 jnd"]["patched"].ms
+    own = sum(patched.get(key, 0) for key in sp.PLUGIN_ROWS)
+    table = sp.profile_table(profiles, "ms", {"strict_guarded 0.8 jnd": (200.0, 1000.0)})
+    ms = own / patched["total"] * 200.0
+    assert table.splitlines()[-1] == (f"| plugin-only parts in the timed prefill, ms (% of a vanilla action) "
+                                      f"| {ms:.1f} ({ms / 10:.1f}%) |")
+    assert "timed prefill" not in sp.profile_table(profiles, "ms")
+
+
 def test_row_check_can_fail(bench_modules):
     sm = bench_modules["speed_measure"]
     bad = {"rows_seen": [10, 5], "rows_plan": [10, 5], "rows_oracle": [10, 6]}

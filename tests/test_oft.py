@@ -195,6 +195,29 @@ def test_estimator_must_fit_the_oft_model(oft):
         jnd_patch.apply(oft, other)
 
 
+def test_a_two_view_estimator_is_cut_to_the_compressed_views(oft, est2, ids, frames, proprio):
+    """``compress_views=(1,)`` with an estimator of both views scores view 1 with view 1's weights,
+    exactly as an estimator holding that view alone would (catches: view 0's weights, a refusal)."""
+    x = torch.randn(1, N_VIS, 64)
+    one = est2.select_views((1,))
+    assert one.config.views == 1 and one.views[0] is est2.views[1]  # shared, not copied
+    with torch.no_grad():
+        assert torch.equal(one(x[:, 256:]), est2(x)[:, 256:])
+    assert est2.select_views((0, 1)) is est2
+    with pytest.raises(ValueError, match="distinct indices in 0..1"):
+        est2.select_views((2,))
+    alone = JNDEstimator(EstimatorConfig(dim=64, views=1, reduction=8, backbone="openvla_oft")).eval()
+    alone.views[0].load_state_dict(est2.views[1].state_dict())
+    got = {}
+    for name, est in (("cut", est2), ("alone", alone)):
+        with jnd_patch.apply(oft, est, policy="budgeted", ratio=0.5, compress_views=(1,),
+                             prune_first_step=True) as handle:
+            run(oft, ids, frames[0], proprio)
+            got[name] = handle.last_step.scores
+    assert torch.isinf(got["cut"][:256]).all() and torch.isfinite(got["cut"][256:]).all()
+    assert torch.equal(got["cut"], got["alone"])
+
+
 def test_remove_gives_the_original_back(oft, est2, ids, frames, proprio, vanilla):
     handle = jnd_patch.apply(oft, est2, ratio=0.8)
     run(oft, ids, frames[0], proprio)

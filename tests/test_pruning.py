@@ -143,6 +143,11 @@ def test_prune_first_step_option(vla, ids, frames, estimator):
         assert step.pruned == 128
         top = sel.top_indices(step.scores, 128)
         assert torch.equal(torch.sort(step.selected).values, torch.sort(top).values)
+        # the note says what happened, and only that (not "full computation")
+        assert step.note == "first step: pruned by score alone (prune_first_step=True)"
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5) as handle:
+        vla.predict_action_tokens(ids, frames[0])
+        assert handle.last_step.pruned == 0 and handle.last_step.note == "full computation (no previous step)"
 
 
 def test_action_attention_is_recorded_from_the_decode_steps(vla, eager_vla, ids, episode, estimator):

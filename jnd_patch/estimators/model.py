@@ -16,7 +16,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -217,6 +217,18 @@ class JNDEstimator(nn.Module, PyTorchModelHubMixin, library_name="jnd-patch", ta
         check_weights(path, model, read_tensors(path))
         safetensors.torch.load_model(model, path, strict=strict, device=str(map_location))
         return model.eval()
+
+    def select_views(self, views: Sequence[int]) -> JNDEstimator:
+        """The estimator of ``views`` only, sharing their weights (``apply`` with ``compress_views``
+        scores the compressed views alone, so a multi-view estimator is cut down to them)."""
+        views = tuple(views)
+        if not views or any(not 0 <= v < self.config.views for v in views) or len(set(views)) != len(views):
+            raise ValueError(f"views {views} must be distinct indices in 0..{self.config.views - 1}")
+        if views == tuple(range(self.config.views)):
+            return self
+        out = JNDEstimator(dataclasses.replace(self.config, views=len(views)))
+        out.views = nn.ModuleList([self.views[v] for v in views])
+        return out.train(self.training)
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """Predicted perturbation for ``tokens`` of shape (B, views * H * W, D)."""

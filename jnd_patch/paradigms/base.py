@@ -234,6 +234,5 @@ class Paradigm:
                             prefill_row=sub(layer_rows.get("prefill_row")), action_guide=sub(guide))
         scores = torch.full((n_vis,), float("-inf"), device=features.device)
         scores[idx] = rank(self.ranker, inputs).to(features.device).float()
-        if inputs.notes:
-            report.note = "; ".join(filter(None, [report.note, *inputs.notes]))
+        report.add_note(*inputs.notes)
         return scores

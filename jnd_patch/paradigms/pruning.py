@@ -75,7 +75,7 @@ class BudgetedPruning(Paradigm):
             similarity, candidates, protected = self.candidates(step.frames, state, state.prev_action_attention)
         else:  # opt-in first step: no temporal cue, every compressible position is a candidate
             similarity, protected, candidates = None, blocked[:0], resolved.compress_idx
-            report.note = "first step: pruned by score alone (prune_first_step=True)"
+            report.add_note("first step: pruned by score alone (prune_first_step=True)")
         scores = self.scores(step.features, similarity, report, state, plan.record.ranker_rows)
         pruned, n_safe = sel.prune_order(scores, candidates, resolved.budget, blocked)
         report.pruned = int(pruned.numel())
