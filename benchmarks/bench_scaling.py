@@ -4,7 +4,8 @@ OpenVLA layout (causal prefill + 6 decode steps) with 1, 2 or 4 images (256, 512
 tokens; 512 is OFT's two views) at ``--layers``, then ``--depths`` at one image. Each model
 is timed as ``bench_speed`` does (settings interleaved, oracle per setting). The stale-K/V
 store is measured: bytes of the storages it keeps alive after the prefill, next to
-2 x layers x visual tokens x kv width x bytes for the layers it holds.
+(2 x layers x kv width + hidden) x prefill tokens x bytes for the layers it holds (full-length K/V
+per layer and the last layer's output).
 
     python benchmarks/bench_scaling.py [--hidden 512] [--views 1 2 4] [--depths 8 16 32] [--repeats 3]
 """

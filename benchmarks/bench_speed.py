@@ -15,8 +15,8 @@ For every setting: relative FLOPs (VLA-Cache's formula), decoder prefill time, t
 (what reuse cannot avoid) and the plugin's code cost against it, per prefill and per action
 (with the decode steps); per-action time and control frequency (OFT: 8 actions per call),
 and the memory of the stale-K/V store
-(measured: bytes of the storages it keeps alive) against 2 x layers x visual x kv width x
-bytes. ``--profile`` adds the ``torch.profiler`` breakdown of the plugin's cost by part.
+(measured: bytes of the storages it keeps alive) against (2 x layers x kv width + hidden) x
+prefill tokens x bytes. ``--profile`` adds the ``torch.profiler`` breakdown of the plugin's cost by part.
 
     python benchmarks/bench_speed.py [--hidden 1024] [--repeats 5] [--ranker jnd fastv]
         [--settings strict_guarded:0.6 budgeted:0.75 ...] [--layout openvla oft] [--profile]
@@ -190,7 +190,7 @@ def run_layout(layout: str, args: argparse.Namespace) -> dict[str, Any]:
         }
         print(f"torch.profiler (CPU, with Python stacks), median of {args.profile_repeats} prefill(s) per setting "
               "on the last frame pair, patched (oracle):\n")
-        timed = {n: (results[n]["decoder"], results["vanilla"]["action"]) for n in profiles}
+        timed = {n: (results[n]["decoder"], results[n]["van_action"]) for n in profiles}
         print(profile_table(profiles, "ms", timed) + "\n\n" + profile_table(profiles, "ops") + "\n")
     return out
 

@@ -161,7 +161,7 @@ def causal_bias(q_pos: torch.Tensor, key_len: int) -> torch.Tensor:
     Built once per forward for rows recorded at many layers (``StepPlan.text_bias``).
     """
     key_pos = torch.arange(key_len, device=q_pos.device)
-    return torch.zeros(q_pos.numel(), key_len, device=q_pos.device).masked_fill_(
+    return torch.zeros(q_pos.numel(), key_len, dtype=torch.float32, device=q_pos.device).masked_fill_(
         key_pos[None, :] > q_pos[:, None], float("-inf"))
 
 

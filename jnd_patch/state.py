@@ -68,7 +68,7 @@ class EpisodeState:
     prev_frames: torch.Tensor | None = None  # (views, 3, H, W)
     prev_attention: torch.Tensor | None = None  # (N,) text-to-vision, previous prefill
     prev_entropy: torch.Tensor | None = None  # (layers recorded,) mean text-row entropy
-    kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # visual K/V per layer
+    kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # (B, KV, L, hd) per layer
     final_visual: torch.Tensor | None = None  # (1, N, D) last-layer output at visual positions
     prev_action_attention: torch.Tensor | None = None  # (N,) action-to-vision, previous step
     action_sum: torch.Tensor | None = None  # this step's action-to-vision rows so far (sum)
@@ -118,7 +118,7 @@ class ForwardRecord:
     Kept apart from the plan: the plan says what the layers do, this is what they observed.
     """
 
-    new_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # visual K/V per layer
+    new_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # full-length K/V per layer
     entropy: dict[int, torch.Tensor] = field(default_factory=dict)  # layer -> mean text-row entropy
     protect_attention: torch.Tensor | None = None  # (N,) text-to-vision at the protection layer
     final_visual: torch.Tensor | None = None  # (1, N, D) last-layer output at visual positions
@@ -180,6 +180,7 @@ class StepPlan:
     mask: dict[int, torch.Tensor | None] = field(default_factory=dict)
     pruned: torch.Tensor | None = None  # visual indices removed from prune_layer on
     prune_layer: int = -1
+    store_from: int = 0  # KV reuse: layers from here on keep their K/V for the next step (the controlled ones)
     text_bias: torch.Tensor | None = None  # causal_bias of the text rows over all keys (causal prefill)
     action_bias: torch.Tensor | None = None  # ... of the action rows over all keys
     stale_kv: dict[int, tuple[torch.Tensor, torch.Tensor]] = field(default_factory=dict)  # previous step's

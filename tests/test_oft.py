@@ -199,8 +199,11 @@ def test_a_two_view_estimator_is_cut_to_the_compressed_views(oft, est2, ids, fra
     """``compress_views=(1,)`` with an estimator of both views scores view 1 with view 1's weights,
     exactly as an estimator holding that view alone would (catches: view 0's weights, a refusal)."""
     x = torch.randn(1, N_VIS, 64)
+    rng = torch.random.get_rng_state()
     one = est2.select_views((1,))
+    assert torch.equal(rng, torch.random.get_rng_state())  # no weights drawn: apply leaves the user's RNG alone
     assert one.config.views == 1 and one.views[0] is est2.views[1]  # shared, not copied
+    assert not one.training and all(p.device.type == "cpu" for p in one.parameters())
     with torch.no_grad():
         assert torch.equal(one(x[:, 256:]), est2(x)[:, 256:])
     assert est2.select_views((0, 1)) is est2

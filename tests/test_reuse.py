@@ -82,11 +82,17 @@ def test_recorded_attention_and_entropy_are_the_unpatched_models(vla, eager_vla,
     with jnd_patch.apply(vla, estimator, ratio=0.6) as handle:
         run(vla, ids, frames[0])  # a full step: the unpatched model computes the same attention
         attention, entropy = handle.state.prev_attention, handle.state.prev_entropy
+        # a compressed step on the same frame (stale K/V == fresh): its text rows are fewer than its
+        # keys, with the masks built once per forward, and must record the same attention
+        run(vla, ids, frames[0])
+        assert max(handle.last_step.reused.values()) > 0
+        again = handle.state.prev_attention, handle.state.prev_entropy
     out = eager_prefill(eager_vla, ids, frames[0])
     text = handle.layout.text_positions(out.attentions[0].shape[-1])
-    assert torch.allclose(attention, text_to_vision(out, 6, text), atol=1e-6)
-    assert not torch.allclose(attention, text_to_vision(out, 5, text), atol=1e-4)
-    assert torch.allclose(entropy, text_entropy(out, range(1, 12), text), atol=1e-5)
+    for att, ent in ((attention, entropy), again):
+        assert torch.allclose(att, text_to_vision(out, 6, text), atol=1e-6)
+        assert not torch.allclose(att, text_to_vision(out, 5, text), atol=1e-4)
+        assert torch.allclose(ent, text_entropy(out, range(1, 12), text), atol=1e-5)
 
 
 @pytest.mark.parametrize("ratio", [0.3, 0.6, 0.9])
@@ -363,12 +369,19 @@ def test_reset_seed_restarts_the_random_order(vla, ids, frames, estimator):
 def test_a_new_prompt_length_carries_only_the_visual_rows_over(vla, ids, frames, estimator):
     """The store is full-length; a prompt of another length reuses its visual rows only. Visual
     tokens precede the prompt in a causal model, so with an unchanged frame the step is exact."""
-    longer = prompt_ids(27, seed=3)
-    expect = run(vla, longer, frames[0])
+    longer, same_length = prompt_ids(27, seed=3), prompt_ids(20, seed=4)
+    assert not torch.equal(same_length, ids)
     with jnd_patch.apply(vla, estimator, ratio=0.8) as handle:
         run(vla, ids, frames[0])
         first_len = next(iter(handle.state.kv.values()))[0].shape[2]
-        tok, log = run(vla, longer, frames[0])
-        assert max(handle.last_step.reused.values()) == round(0.8 * 256)
-        assert next(iter(handle.state.kv.values()))[0].shape[2] == first_len + 7  # the store follows the prompt
-    assert torch.equal(tok, expect[0]) and torch.allclose(log, expect[1], atol=ATOL)
+        for prompt, length in ((same_length, first_len), (longer, first_len + 7)):  # fast path, then the slow
+            tok, log = run(vla, prompt, frames[0])
+            assert max(handle.last_step.reused.values()) == round(0.8 * 256)
+            assert next(iter(handle.state.kv.values()))[0].shape[2] == length  # the store follows the prompt
+            expect = run_unpatched(handle, vla, prompt, frames[0])
+            assert torch.equal(tok, expect[0]) and torch.allclose(log, expect[1], atol=ATOL)
+
+
+def run_unpatched(handle, vla, prompt, pv):
+    with handle.disabled():
+        return run(vla, prompt, pv)

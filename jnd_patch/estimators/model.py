@@ -226,9 +226,11 @@ class JNDEstimator(nn.Module, PyTorchModelHubMixin, library_name="jnd-patch", ta
             raise ValueError(f"views {views} must be distinct indices in 0..{self.config.views - 1}")
         if views == tuple(range(self.config.views)):
             return self
-        out = JNDEstimator(dataclasses.replace(self.config, views=len(views)))
+        with torch.device("meta"):  # no weights drawn (nor the global RNG advanced) for views replaced next
+            out = JNDEstimator(dataclasses.replace(self.config, views=len(views)))
         out.views = nn.ModuleList([self.views[v] for v in views])
-        return out.train(self.training)
+        out.training = self.training
+        return out
 
     def forward(self, tokens: torch.Tensor) -> torch.Tensor:
         """Predicted perturbation for ``tokens`` of shape (B, views * H * W, D)."""

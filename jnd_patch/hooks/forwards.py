@@ -115,16 +115,18 @@ def _restore_layout(plan: StepPlan, hidden: torch.Tensor) -> torch.Tensor:
 def _merge_stale(fresh: torch.Tensor, stale: torch.Tensor, plan: StepPlan, idx: int) -> torch.Tensor:
     """(B, KV, n, hd) fresh states at the kept positions over the previous step's (B, KV, L, hd).
 
-    The store keeps each layer's full-length K/V, so the merge is one out-of-place row copy:
-    every position is kept (fresh) or reused (stale). A prompt of another length keeps only
-    the visual rows, whose positions the layout fixes.
+    The store keeps each layer's full-length K/V, so the merge is one operator: a copy of the
+    stored tensor (never written in place: the previous step's cache may still hold it) with the
+    fresh rows written over it; every position is kept (fresh) or reused (stale). A prompt of
+    another length keeps only the visual rows, whose positions the layout fixes.
     """
+    kept = plan.kept[idx]
     if stale.shape[2] != plan.seq_len:
         vis = slice(plan.vis_start, plan.vis_start + plan.num_visual)
         base = fresh.new_zeros(fresh.shape[0], fresh.shape[1], plan.seq_len, fresh.shape[-1])
         base[:, :, vis] = stale[:, :, vis]
-        stale = base
-    return stale.to(fresh.dtype).index_copy(2, plan.kept[idx], fresh)
+        return base.index_copy_(2, kept, fresh)
+    return stale.to(fresh.dtype).index_copy(2, kept, fresh)
 
 
 def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, x: torch.Tensor, kwargs: dict) -> tuple:
@@ -141,7 +143,8 @@ def _attention_step(attn: nn.Module, idx: int, plan: StepPlan, x: torch.Tensor, 
         if plan.reused[idx].numel():
             stale_k, stale_v = plan.stale_kv[idx]
             keys, values = _merge_stale(k, stale_k, plan, idx), _merge_stale(v, stale_v, plan, idx)
-        plan.record.new_kv[idx] = (keys.detach(), values.detach())  # the store: full length, merge-ready
+        if idx >= plan.store_from:  # the store: full length, merge-ready (layers before the first reuse: none)
+            plan.record.new_kv[idx] = (keys.detach(), values.detach())
     if cache is not None:
         keys, values = cache.update(keys, values, idx)
     groups = q.shape[1] // keys.shape[1]

@@ -71,7 +71,7 @@ class StaleKVReuse(Paradigm):
 
     def plan_inputs(self) -> dict:
         return {**super().plan_inputs(), "protect_layer": self.resolved.protect_layer,
-                "record_entropy": self.settings.schedule == "vla_cache"}
+                "record_entropy": self.settings.schedule == "vla_cache", "store_from": self.resolved.layers[0]}
 
     def start_plan(self, plan: StepPlan, features: torch.Tensor) -> None:
         fill_reuse_plan(plan, {})
