@@ -118,6 +118,12 @@ def _ms(x: float) -> str:
     return f"{1e3 * x:.1f}"
 
 
+def profile_timing(results: dict[str, dict[str, Any]], names: list[str]) -> dict[str, tuple[float, float]]:
+    """Setting -> (its timed prefill, its paired vanilla action), in ms as the tables print them
+    (the results hold seconds)."""
+    return {n: (1e3 * results[n]["decoder"], 1e3 * results[n]["van_action"]) for n in names}
+
+
 def prefill_table(results: dict[str, dict[str, Any]]) -> str:
     """Ratios to vanilla are medians of per-step ratios to the vanilla run just before the setting."""
     lines = ["| setting | rel. FLOPs | decoder prefill ms | / vanilla | oracle ms | oracle / vanilla "
@@ -190,7 +196,7 @@ def run_layout(layout: str, args: argparse.Namespace) -> dict[str, Any]:
         }
         print(f"torch.profiler (CPU, with Python stacks), median of {args.profile_repeats} prefill(s) per setting "
               "on the last frame pair, patched (oracle):\n")
-        timed = {n: (results[n]["decoder"], results[n]["van_action"]) for n in profiles}
+        timed = profile_timing(results, list(profiles))
         print(profile_table(profiles, "ms", timed) + "\n\n" + profile_table(profiles, "ops") + "\n")
     return out
 

@@ -81,6 +81,12 @@ def test_plugin_share_of_an_action_scales_the_profiled_share_to_the_timed_prefil
     assert table.splitlines()[-1] == (f"| plugin-only parts in the timed prefill, ms (% of a vanilla action) "
                                       f"| {ms:.1f} ({ms / 10:.1f}%) |")
     assert "timed prefill" not in sp.profile_table(profiles, "ms")
+    # what bench_speed passes is in the tables' ms (the results hold seconds)
+    results = speed_run["results"]
+    timing = bench_modules["bench_speed"].profile_timing(results, ["strict_guarded 0.8 jnd"])
+    prefill, action = timing["strict_guarded 0.8 jnd"]
+    assert f"{prefill:.1f}" == bench_modules["bench_speed"]._ms(results["strict_guarded 0.8 jnd"]["decoder"])
+    assert action == pytest.approx(1e3 * results["strict_guarded 0.8 jnd"]["van_action"]) and action > prefill
 
 
 def test_row_check_can_fail(bench_modules):
