@@ -15,7 +15,8 @@ TINY = ["--hidden", "64", "--layers", "4", "--repeats", "1", "--warmup", "1"]
 def bench_modules():
     sys.path.insert(0, str(BENCHMARKS))
     try:
-        yield {name: importlib.import_module(name) for name in ("bench_speed", "bench_scaling", "speed_measure")}
+        names = ("bench_speed", "bench_scaling", "speed_measure", "speed_profile")
+        yield {name: importlib.import_module(name) for name in names}
     finally:
         sys.path.remove(str(BENCHMARKS))
 
@@ -72,7 +73,7 @@ def test_profile_attributes_the_plugin_parts(speed_run):
 
 
 def test_plugin_share_of_an_action_scales_the_profiled_share_to_the_timed_prefill(bench_modules, speed_run):
-    sp = importlib.import_module("speed_profile")
+    sp = bench_modules["speed_profile"]
     profiles = {"strict_guarded 0.8 jnd": speed_run["profiles"]["strict_guarded 0.8 jnd"]}
     patched = profiles["strict_guarded 0.8 jnd"]["patched"].ms
     own = sum(patched.get(key, 0) for key in sp.PLUGIN_ROWS)
