@@ -214,12 +214,27 @@ def test_records_resume_and_survive_a_torn_line(tmp_path):
     assert got == {"a": 2, "b": 3}  # the newest record wins, whatever file name sorts first
 
 
-def _record(policy, ratio, ranker, suite, success, latency, rel, achieved=0.0, chunk=1, error=None):
+def _record(policy, ratio, ranker, suite, success, latency, rel, achieved=0.0, chunk=1, error=None, task_id=0):
     return {"key": f"{policy}{ratio}{ranker}{suite}{success}{latency}", "model": "tiny", "family": "openvla",
+            "task_id": task_id,
             "random_weights": True, "policy": policy, "ratio": ratio, "ranker": ranker, "suite": suite,
             "success": success, "error": error, "latency_ms": latency, "flops": [2e12 * r for r in rel],
             "relative_flops": rel, "achieved": [achieved] * len(rel), "chunk": chunk, "timing": "wall_clock",
             "device": "cpu", "max_steps": None}
+
+
+def test_per_task_table_when_rows_span_several_tasks():
+    """Successes / episodes per (suite, task) and row; one task only: no per-task table."""
+    recs = [_record("none", 0.0, "-", "libero_object", ok, [10.0], [1.0], task_id=t)
+            for t, ok in [(0, True), (0, False), (3, True)]]
+    recs.append(_record("budgeted", 0.875, "jnd", "libero_object", False, [5.0], [0.3], 0.875, task_id=3))
+    rows = tables.summarize(recs)
+    van = next(r for r in rows if r["policy"] == "none")
+    assert van["tasks"] == {"libero_object/0": [1, 2], "libero_object/3": [1, 1]}
+    text = tables.markdown(rows)
+    assert "| Method | libero_object/0 | libero_object/3 |" in text
+    assert "| 1/2 | 1/1 |" in text and "| -- | 0/1 |" in text
+    assert "Per task" not in tables.markdown(tables.summarize(recs[:2]))
 
 
 def test_tables_in_the_papers_layout(tmp_path):
@@ -244,7 +259,8 @@ def test_tables_in_the_papers_layout(tmp_path):
     assert len(short) == 2 and all("has 2 episode(s), other rows up to 3" in w for w in short)
     text = tables.markdown(tables.summarize(recs))
     assert tables.TINY_WARNING in text and "wall clock" in text
-    lines = text.splitlines()
+    assert "| Method | libero_spatial/0 | libero_object/0 |" in text  # two tasks: the per-task table follows
+    lines = text.split("Per task")[0].splitlines()
     header = next(line for line in lines if line.startswith("| Method"))
     assert header.split(" | ")[1:3] == ["Spatial", "Object"] and "Freq.(Hz)" in header
     first_cells = [line.split("|")[1].strip() for line in lines if line.startswith("| ")]

@@ -83,7 +83,7 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         wins = sum(bool(r["success"]) for r in recs)
         mean_latency = _mean(latency)
         rows.append({
-            "model": model, "family": group[0]["family"],
+            "model": model, "family": group[0]["family"], "tasks": _per_task(recs),
             "random_weights": any(r["random_weights"] for r in group),
             "policy": policy, "ratio": ratio, "ranker": ranker, "row_id": row_id,
             "base_id": group[0].get("base_id"), "setting": group[0].get("setting"),
@@ -110,6 +110,29 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
     rows.sort(key=lambda r: (r["model"], order.get(r["policy"], 9), r["ratio"], r["ranker"] != BASELINE_RANKER,
                              r["ranker"], r["row_id"] or ""))
     return rows
+
+
+def _per_task(recs: list[dict[str, Any]]) -> dict[str, list[int]]:
+    """``"suite/task_id"`` -> [successes, episodes], in suite then task order."""
+    out: dict[str, list[int]] = {}
+    for r in sorted(recs, key=lambda r: (list(protocol.SUITES).index(r["suite"]), r["task_id"])):
+        cell = out.setdefault(f"{r['suite']}/{r['task_id']}", [0, 0])
+        cell[0] += bool(r["success"])
+        cell[1] += 1
+    return out
+
+
+def per_task_markdown(rows: list[dict[str, Any]], tagged: bool) -> list[str]:
+    """Successes / episodes per task and row (only where a model's rows span several tasks)."""
+    tasks = list(dict.fromkeys(t for r in rows for t in r["tasks"]))
+    if len(tasks) < 2:
+        return []
+    out = ["Per task (successes / episodes):", "", "| Method | " + " | ".join(tasks) + " |",
+           "|" + "---|" * (len(tasks) + 1)]
+    for r in rows:
+        cells = [f"{r['tasks'][t][0]}/{r['tasks'][t][1]}" if t in r["tasks"] else "--" for t in tasks]
+        out.append(f"| {_method(r, tagged)} ({r['policy']}, {_ratio_label(r)}) | " + " | ".join(cells) + " |")
+    return [*out, ""]
 
 
 def _warn_mixed_estimators(row: dict[str, Any], recs: list[dict[str, Any]]) -> None:
@@ -240,6 +263,7 @@ def markdown(rows: list[dict[str, Any]]) -> str:
                      str(r["interrupted"])]
             out.append("| " + " | ".join(cells) + " |")
         out.append("")
+        out += per_task_markdown(mrows, tagged)
         if tagged:
             out.append("Settings of the tagged rows:")
             for r in mrows:
