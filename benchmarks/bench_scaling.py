@@ -18,6 +18,7 @@ from typing import Any
 
 import torch
 import transformers
+from allocator import MODES, setup
 from bench_speed import cpu_name
 from results_page import add_markdown_argument, recorded
 from speed_measure import Runner, expected_store_bytes, parse_settings
@@ -38,6 +39,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--ranker", default="jnd")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--allocator", choices=MODES, default="pinned",
+                    help="CPU: glibc's malloc thresholds fixed (default) or as configured (see allocator.py)")
     add_markdown_argument(ap)
     return ap.parse_args(argv)
 
@@ -82,13 +85,14 @@ def table(rows: list[dict[str, Any]]) -> str:
 def main(argv: list[str] | None = None) -> list[dict[str, Any]]:
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    allocator = setup(args.allocator) if args.device == "cpu" else "CUDA caching allocator"
     rows = [r for views, layers in configs(args) for r in run_config(views, layers, args)]
     where = cpu_name() if args.device == "cpu" else torch.cuda.get_device_name(torch.device(args.device))
     with recorded(args.markdown, "Scaling: time and memory against visual tokens and depth", __file__, argv):
         print(f"OpenVLA-layout random models, hidden {args.hidden}, float32, {where}, "
               f"{torch.get_num_threads()} thread(s); transformers {transformers.__version__}, "
               f"torch {torch.__version__}; median of {args.repeats} steps after {args.warmup} warm-up, "
-              "settings interleaved per model\n")
+              f"settings interleaved per model; {allocator}\n")
         print(table(rows))
     return rows
 

@@ -38,6 +38,7 @@ from typing import Any
 
 import torch
 import transformers
+from allocator import MODES, setup
 from results_page import add_markdown_argument, recorded
 from speed_measure import Runner, Setting, expected_store_bytes, parse_settings
 from speed_models import FAMILIES, LLAMA2_7B, Bench, ModelSize, build_bench
@@ -71,8 +72,12 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--ranker", nargs="+", default=["jnd"], help="one row per ranker for every setting")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--device", default="cpu")
+    ap.add_argument("--allocator", choices=MODES, default="pinned",
+                    help="CPU: glibc's malloc thresholds fixed (default) or as configured (see allocator.py)")
     ap.add_argument("--dtype", choices=DTYPES, default=None, help="default float32 (full size: bfloat16)")
     ap.add_argument("--full-size", action="store_true", help="Llama-2-7B-shaped decoder (see above)")
+    ap.add_argument("--runs", type=int, default=1, help="whole runs per family (a fresh model each), then a "
+                    "table of every run's decode / vanilla's")
     ap.add_argument("--profile", action="store_true", help="torch.profiler breakdown of the plugin's cost")
     ap.add_argument("--profile-repeats", type=int, default=1, help="profiled prefills per setting (medians)")
     add_markdown_argument(ap)
@@ -114,8 +119,8 @@ def describe(bench: Bench, args: argparse.Namespace, seq: int) -> str:
             f"{256 * bench.views} visual tokens, {seq}-token prefill, {args.dtype}; {where}; transformers "
             f"{transformers.__version__}, torch {torch.__version__}; median of {args.repeats} steps after "
             f"{args.warmup} warm-up, all settings interleaved"
-            + ("; ratios to vanilla per step, against a vanilla step run right before each setting"
-               if dev.type == "cpu" else ""))
+            + (f"; ratios to vanilla per step, against a vanilla step run right before each setting; "
+               f"{args.allocator_text}" if dev.type == "cpu" else ""))
 
 
 def _ms(x: float) -> str:
@@ -146,13 +151,14 @@ def action_table(results: dict[str, dict[str, Any]], bench: Bench, dtype: torch.
     per_call = OFT_ACTIONS_PER_CALL if bench.family == "oft" else 1
     cuda = bench.device.type == "cuda"
     lines = ["| setting | per-action ms | / vanilla | control Hz | decode ms (6 steps) patched / oracle "
-             "| plugin code cost per action ms (% of vanilla action) | K/V store MB measured / expected (layers) "
-             "| KV cache MB |" + (" step peak MB |" if cuda else ""),
-             "|---|---|---|---|---|---|---|---|" + ("---|" if cuda else "")]
+             "| decode / vanilla's | plugin code cost per action ms (% of vanilla action) "
+             "| K/V store MB measured / expected (layers) | KV cache MB |" + (" step peak MB |" if cuda else ""),
+             "|---|---|---|---|---|---|---|---|---|" + ("---|" if cuda else "")]
     for name, m in results.items():
         layers = int(m.get("store_layers", 0))
         expected = expected_store_bytes(bench, layers, dtype, seq) if layers else 0
-        decode = f"{_ms(m['decode'])} / {_ms(m['oracle_decode'])}" if bench.family == "openvla" else "-"
+        openvla = bench.family == "openvla"
+        decode = f"{_ms(m['decode'])} / {_ms(m['oracle_decode'])} | {m['decode_ratio']:.3f}" if openvla else "- | -"
         peak = f" {m['peak'] / 2**20:.0f} |" if cuda else ""
         lines.append(f"| {name} | {_ms(m['action'])} | {m['action_ratio']:.3f} "
                      f"| {per_call / m['action']:.2f} | {decode} "
@@ -171,6 +177,17 @@ def paper_table(family: str, results: dict[str, dict[str, Any]]) -> str:
              "|---|---|---|---|---|"]
     for name, (ms, flops, vanilla) in rows:
         lines.append(f"| {name} | {ms:.2f} | {ms / vanilla:.3f} | {flops:.3f} | {results[name]['action_ratio']:.3f} |")
+    return "\n".join(lines)
+
+
+def runs_table(runs: list[dict[str, Any]]) -> str:
+    """Per setting: each run's decode after the prefill / vanilla's decode (paired per step) and the worst."""
+    names = list(runs[0]["results"])
+    lines = ["| setting | " + " | ".join(f"run {i + 1}" for i in range(len(runs))) + " | worst |",
+             "|---|" + "---|" * (len(runs) + 1)]
+    for name in names:
+        ratios = [run["results"][name]["decode_ratio"] for run in runs]
+        lines.append(f"| {name} | " + " | ".join(f"{r:.3f}" for r in ratios) + f" | {max(ratios):.3f} |")
     return "\n".join(lines)
 
 
@@ -209,13 +226,22 @@ def main(argv: list[str] | None = None) -> dict[str, dict[str, Any]]:
     """Runs every family in turn (one model alive at a time); returns each family's results."""
     args = parse_args(argv)
     torch.set_num_threads(args.threads)
+    args.allocator_text = setup(args.allocator) if args.device == "cpu" else ""
     out = {}
     title = "Speed: reuse and pruning against vanilla and the oracle" + (" (full size)" if args.full_size else "")
     with recorded(args.markdown, title, __file__, argv):
         for family in args.family:
-            out[family] = run_family(family, args)
-            if torch.cuda.is_available():
-                torch.cuda.empty_cache()
+            runs = []
+            for i in range(args.runs):
+                if args.runs > 1:
+                    print(f"## {family}: run {i + 1} of {args.runs}\n")
+                runs.append(run_family(family, args))
+                if torch.cuda.is_available():
+                    torch.cuda.empty_cache()
+            out[family] = runs[-1]
+            if args.runs > 1 and family == "openvla":
+                print(f"Decode (6 steps) after the prefill / vanilla's decode, median of the per-step ratios, "
+                      f"each of {args.runs} runs:\n\n{runs_table(runs)}\n")
     return out
 
 

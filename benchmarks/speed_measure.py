@@ -340,7 +340,7 @@ class Runner:
             m["cache"] = storage_bytes(cache_tensors(compat.output_cache(out) if b.family == "openvla" else None))
             m.update(self._timed_action(pv), rel_flops=1.0, store=0)
             m.update(self._oracle_decode(pv, out))
-            m["van_decoder"], m["van_action"] = m["decoder"], m["action"]
+            m["van_decoder"], m["van_action"], m["van_decode"] = m["decoder"], m["action"], m["decode"]
             return m
         van: dict[str, float] = {}
         if self.paired_vanilla:  # vanilla next to this setting: its ratios are paired in time
@@ -369,7 +369,7 @@ class Runner:
             m.update(self._timed_action(pv))
         m.update(self._oracle_decode(pv, out))
         if van:
-            m["van_decoder"], m["van_action"] = van["decoder"], van["action"]
+            m["van_decoder"], m["van_action"], m["van_decode"] = van["decoder"], van["action"], van["decode"]
         if warmup and self.check_rows:
             m["rows_seen"] = rows_seen
             check_rows(s, m)
@@ -390,6 +390,7 @@ class Runner:
                     base = base or m  # the vanilla step of this round (settings start with vanilla)
                     m.setdefault("van_decoder", base["van_decoder"])
                     m.setdefault("van_action", base["van_action"])
+                    m.setdefault("van_decode", base["van_decode"])
                     if i <= warmup:
                         first[s.name] = m
                     else:
@@ -415,6 +416,7 @@ PAIRED = {  # derived per step (paired in time: vanilla runs right before each s
     "prefill_ratio": lambda m: m["decoder"] / m["van_decoder"],
     "oracle_ratio": lambda m: m["oracle"] / m["van_decoder"],
     "action_ratio": lambda m: m["action"] / m["van_action"],
+    "decode_ratio": lambda m: m["decode"] / m["van_decode"] if m["van_decode"] else float("nan"),  # OFT: none
 }
 
 

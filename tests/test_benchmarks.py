@@ -199,3 +199,55 @@ def test_libero_rollout_markdown_page(tmp_path, capsys):
     assert script.main(["--merge", "--out", str(out), "--markdown", str(merged)]) == 0
     assert table in assert_results_page(merged, "python examples/libero_rollout.py --merge")
     capsys.readouterr()
+
+
+FAULT_PROBE = """
+import resource, sys, torch
+sys.path.insert(0, {benchmarks!r})
+import allocator
+print(allocator.setup({mode!r}))
+def faults():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+caches = [torch.zeros(1050 * 1024) for _ in range(64)]  # 32 layers' K and V at 1,050 tokens, width 1,024
+counts = []
+for _ in range(3):
+    before = faults()
+    for step in range(6):  # a decode: every cache one row longer each step, the old one freed
+        caches = [torch.cat([c, torch.ones(1024)]) for c in caches]
+    counts.append(faults() - before)
+print(sum(counts[1:]))
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_pinned_allocator_stops_the_refaulting_that_slowed_decode():
+    """A decode's growing caches, as glibc is configured: each new cache is a little larger than
+    the last one freed, so it gets a fresh mmap whose every page faults (measured: 407,000
+    faults per 6 steps); pinned, they come from the heap (3,000-8,000). Planted bug: make
+    ``allocator.pin`` return without calling mallopt, and ``pinned`` faults as ``default``."""
+    import subprocess
+
+    counts = {}
+    for mode in ("default", "pinned"):
+        code = FAULT_PROBE.format(benchmarks=str(BENCHMARKS), mode=mode)
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+        out = out.split("\n")
+        counts[mode] = int(out[1])
+        assert out[0].startswith("allocator: glibc malloc")
+    pages = 2 * 6 * 64 * 1050 * 1024 * 4 // 4096  # two rounds of the caches' new pages
+    assert counts["default"] > pages // 2 and counts["pinned"] < pages // 20, counts
+
+
+def test_bench_decode_page(tmp_path):
+    """Both allocator modes, each in its own process, three decodes each, on one results page."""
+    import subprocess
+
+    page = tmp_path / "decode.md"
+    cmd = [sys.executable, str(BENCHMARKS / "bench_decode.py"), "--hidden", "64", "--layers", "2", "--views", "1",
+           "--repeats", "1", "--markdown", str(page)]
+    subprocess.run(cmd, check=True, capture_output=True, cwd=ROOT)
+    text = assert_results_page(page, "python benchmarks/bench_decode.py --hidden 64")
+    for mode in ("default", "pinned"):
+        for condition in ("vanilla", "after reuse", "after reuse, unpatched"):
+            assert f"| {mode} | 256 | {condition} |" in text
+    assert "| pinned | 256 | vanilla | " in text and "| 1.000 | 1.000 |" in text
