@@ -10,8 +10,9 @@ one-token decode steps of one control step timed in three ways, interleaved roun
 - ``after reuse, unpatched``: the same prefill's cache decoded by the stock model once the
   patch is removed and its store freed (the plugin out of the decode).
 
-Per condition: wall, user and system time and minor page faults of the process during the
-decode (``getrusage``), medians over ``--repeats`` rounds, and the ratio to the vanilla decode
+Per condition: wall, user and system time, the time off the CPU (wall - user - system: waiting
+for a core another process holds) and minor page faults of the process during the decode
+(``getrusage``), medians over ``--repeats`` rounds, and the ratio to the vanilla decode
 of the same round. Each ``--allocator`` mode runs in a fresh process, so that no mode inherits
 another's heap: ``default`` is glibc as configured, ``pinned`` fixes its mmap and trim
 thresholds (``allocator.py``).
@@ -45,6 +46,7 @@ import jnd_patch
 
 CONDITIONS = ("vanilla", "after reuse", "after reuse, unpatched")
 FIELDS = ("wall", "user", "sys", "faults")
+SHOWN = (*FIELDS, "off_cpu")
 
 
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
@@ -70,7 +72,9 @@ def measured(fn: Callable[..., Any], *args: Any) -> dict[str, float]:
     """Wall, user, system seconds and minor page faults of ``fn(*args)``."""
     before = usage()
     fn(*args)
-    return dict(zip(FIELDS, (b - a for a, b in zip(before, usage(), strict=True)), strict=True))
+    m = dict(zip(FIELDS, (b - a for a, b in zip(before, usage(), strict=True)), strict=True))
+    m["off_cpu"] = m["wall"] - m["user"] - m["sys"]
+    return m
 
 
 def rounds(args: argparse.Namespace, views: int) -> list[dict[str, dict[str, float]]]:
@@ -107,7 +111,7 @@ def summary(rows: list[dict[str, dict[str, float]]]) -> dict[str, dict[str, floa
     out = {}
     for c in CONDITIONS:
         ratios = [r[c]["wall"] / r["vanilla"]["wall"] for r in rows]
-        out[c] = {f: statistics.median(r[c][f] for r in rows) for f in FIELDS}
+        out[c] = {f: statistics.median(r[c][f] for r in rows) for f in SHOWN}
         out[c].update(ratio=statistics.median(ratios), worst=max(ratios))
     return out
 
@@ -130,13 +134,14 @@ def spawn(mode: str, views: int, args: argparse.Namespace) -> dict[str, Any]:
 
 
 def table(results: list[tuple[str, int, dict[str, Any]]]) -> str:
-    lines = ["| allocator | visual tokens | decode of | wall ms (6 steps) | user ms | system ms | minor faults "
-             "| / vanilla (median) | / vanilla (worst round) |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| allocator | visual tokens | decode of | wall ms (6 steps) | user ms | system ms | off CPU ms "
+             "| minor faults | / vanilla (median) | / vanilla (worst round) |", "|---" * 10 + "|"]
     for mode, views, res in results:
         for c in CONDITIONS:
             m = res["summary"][c]
             lines.append(f"| {mode} | {256 * views} | {c} | {1e3 * m['wall']:.0f} | {1e3 * m['user']:.0f} "
-                         f"| {1e3 * m['sys']:.0f} | {m['faults']:.0f} | {m['ratio']:.3f} | {m['worst']:.3f} |")
+                         f"| {1e3 * m['sys']:.0f} | {1e3 * m['off_cpu']:.0f} | {m['faults']:.0f} "
+                         f"| {m['ratio']:.3f} | {m['worst']:.3f} |")
     return "\n".join(lines)
 
 
