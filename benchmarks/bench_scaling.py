@@ -70,13 +70,14 @@ def run_config(views: int, layers: int, args: argparse.Namespace) -> list[dict[s
 def table(rows: list[dict[str, Any]]) -> str:
     lines = ["| visual tokens | layers | prefill tokens | setting | rel. FLOPs | decoder prefill ms | / vanilla "
              "| efficiency (oracle / patched) | efficiency (oracle + stale keys / patched) | per-action ms | / vanilla "
-             "| K/V store MB measured / expected (layers) | KV cache MB |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| decode ms (6 steps) | decode / vanilla's | K/V store MB measured / expected (layers) | KV cache MB |",
+             "|---" * 15 + "|"]
     for r in rows:
         lines.append(f"| {r['visual']} | {r['layers']} | {r['seq']} | {r['setting']} | {r['rel_flops']:.3f} "
                      f"| {1e3 * r['decoder']:.1f} | {r['prefill_ratio']:.3f} | {r['efficiency']:.3f} "
                      f"| {r['efficiency_keys']:.3f} "
                      f"| {1e3 * r['action']:.1f} | {r['action_ratio']:.3f} "
+                     f"| {1e3 * r['decode']:.1f} | {r['decode_ratio']:.3f} "
                      f"| {r['store'] / 2**20:.2f} / {r['expected'] / 2**20:.2f} ({int(r.get('store_layers', 0))}) "
                      f"| {r['cache'] / 2**20:.2f} |")
     return "\n".join(lines)
