@@ -251,3 +251,20 @@ def test_bench_decode_page(tmp_path):
         for condition in ("vanilla", "after reuse", "after reuse, unpatched"):
             assert f"| {mode} | 256 | {condition} |" in text
     assert "| pinned | 256 | vanilla | " in text and "| 1.000 | 1.000 |" in text
+
+
+def test_bc_step_cost_table(bench_modules, tmp_path):
+    """One row per size and family; parameters counted once for tied embeddings; sizes validated."""
+    import bench_bc_step
+
+    page = tmp_path / "bc-step.md"
+    rows = bench_bc_step.main(["--sizes", "2x32", "3x64", "--repeats", "1", "--batch-size", "1", "--markdown",
+                               str(page)])
+    assert [(r["size"], r["family"]) for r in rows] == [("2x32", "oft"), ("2x32", "openvla"), ("3x64", "oft"),
+                                                        ("3x64", "openvla")]
+    deeper = {r["family"]: r["params"] for r in rows if r["size"] == "3x64"}
+    model = bench_bc_step.FAMILIES["oft"](**bench_bc_step.architecture("3x64"))
+    assert deeper["oft"] == sum(p.numel() for p in model.parameters())  # parameters() yields a tied one once
+    assert "| 3x64 | openvla | 2 / 1 | 256 |" in assert_results_page(page, "python benchmarks/bench_bc_step.py")
+    with pytest.raises(SystemExit, match="LAYERSxHIDDEN"):
+        bench_bc_step.architecture("8-96")
