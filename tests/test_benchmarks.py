@@ -210,12 +210,12 @@ def faults():
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
 caches = [torch.zeros(1050 * 1024) for _ in range(64)]  # 32 layers' K and V at 1,050 tokens, width 1,024
 counts = []
-for _ in range(3):
+for _ in range(5):
     before = faults()
     for step in range(6):  # a decode: every cache one row longer each step, the old one freed
         caches = [torch.cat([c, torch.ones(1024)]) for c in caches]
     counts.append(faults() - before)
-print(sum(counts[1:]))
+print(sum(counts[3:]))  # the last two rounds: pinned, the heap has settled by then
 """
 
 
@@ -223,7 +223,8 @@ print(sum(counts[1:]))
 def test_pinned_allocator_stops_the_refaulting_that_slowed_decode():
     """A decode's growing caches, as glibc is configured: each new cache is a little larger than
     the last one freed, so it gets a fresh mmap whose every page faults (measured: 407,000
-    faults per 6 steps); pinned, they come from the heap (3,000-8,000). Planted bug: make
+    faults per 6 steps); pinned, they come from the heap, which settles within three rounds
+    (measured: 0-4,443 faults in rounds 4-5, 91,504 / 29,630 / 10,864 before). Planted bug: make
     ``allocator.pin`` return without calling mallopt, and ``pinned`` faults as ``default``."""
     import subprocess
 
@@ -234,7 +235,7 @@ def test_pinned_allocator_stops_the_refaulting_that_slowed_decode():
         out = out.split("\n")
         counts[mode] = int(out[1])
         assert out[0].startswith("allocator: glibc malloc")
-    pages = 2 * 6 * 64 * 1050 * 1024 * 4 // 4096  # two rounds of the caches' new pages
+    pages = 2 * 6 * 64 * 1050 * 1024 * 4 // 4096  # two rounds of the caches' new pages (about)
     assert counts["default"] > pages // 2 and counts["pinned"] < pages // 20, counts
 
 
