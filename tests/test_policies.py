@@ -17,7 +17,7 @@ from jnd_patch.families.policies import BCOFT, POLICY_TAG, BCOpenVLA, action_tok
 from jnd_patch.libero import demos
 from jnd_patch.testing import random_pixel_values
 from jnd_patch.training import policy_data as bc_data
-from jnd_patch.training.policy_train import BCConfig, train
+from jnd_patch.training.policy_train import BCConfig, best_checkpoint, train
 
 h5py = pytest.importorskip("h5py")
 TASK = SimpleNamespace(name="pick_up_the_soup_and_place_it_in_the_basket", suite="libero_object", task_id=0,
@@ -106,7 +106,7 @@ def test_normaliser_and_action_tokens_follow_openvla() -> None:
 @pytest.mark.parametrize("family", ["openvla", "oft"])
 def test_training_lowers_loss_and_checkpoint_reloads_identically(demo_dir: Path, tmp_path: Path, family: str) -> None:
     cache = bc_data.build_cache(demo_dir, tmp_path / "cache", views=2, progress=False)
-    cfg = BCConfig(family=family, steps=30, batch_size=4, lr=2e-3, warmup=2, heldout=0.25, eval_every=30,
+    cfg = BCConfig(family=family, steps=30, batch_size=4, lr=2e-3, warmup=2, heldout=0.25, eval_every=10,
                    eval_frames=12, save_every=15, hidden=32, layers=2, channels=8, vision_dim=16)
     out = tmp_path / "policy"
     final = train(cache, cfg, out, progress=False, command="test")
@@ -115,6 +115,11 @@ def test_training_lowers_loss_and_checkpoint_reloads_identically(demo_dir: Path,
     assert final["train"][key] < 0.9 * _untrained_loss(cache, cfg, family)
     assert model.provenance["data"]["heldout_episodes"] and model.provenance["step"] == 30
     assert json.loads((out / "config.json").read_text())[POLICY_TAG] == family
+    history = model.provenance["history"]  # OUT.best: the evaluation with the lowest held-out loss
+    best = (BCOFT if family == "oft" else BCOpenVLA).from_pretrained(best_checkpoint(out))
+    losses = [h["heldout"][key] for h in history]
+    assert [h["step"] for h in history] == [10, 20, 30]
+    assert best.provenance["step"] == history[losses.index(min(losses))]["step"]
     policy = load_policy(str(out))
     images = [np.asarray(cache.frames[0, v]) for v in range(policy.views)]
     proprio = cache.proprio[0].astype(np.float64) if policy.uses_proprio else None

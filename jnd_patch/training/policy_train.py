@@ -11,7 +11,8 @@ processes take the steps one process takes with N times the batch. ``--resume`` 
 all-or-nothing, so a kill at any point and ``--resume`` end on the uninterrupted run's weights;
 flags left out take the checkpoint's values, other data, family, model or run settings are
 refused. The final directory ``OUT`` is a ``from_pretrained`` checkpoint whose config carries
-its provenance.
+its provenance; ``OUT.best`` is the evaluated one with the lowest held-out loss (model selection
+on held-out demonstrations only).
 """
 
 from __future__ import annotations
@@ -66,6 +67,7 @@ from .runtime import (
 PROG = "python -m jnd_patch.training.policy_train"
 TOLERANCE_BINS = 5
 OPTIMIZER = "optimizer.safetensors"  # in OUT.last, beside the from_pretrained files
+SELECTION = {"oft": "l1", "openvla": "ce"}  # the held-out loss that picks OUT.best (lower is better)
 ARCHITECTURE = ("hidden", "layers", "heads", "kv_heads", "intermediate", "channels", "vision_dim")
 
 
@@ -224,6 +226,12 @@ def last_checkpoint(out: str | os.PathLike) -> Path:
     return out.with_name(out.name + ".last")
 
 
+def best_checkpoint(out: str | os.PathLike) -> Path:
+    """``OUT.best``: the evaluated checkpoint with the lowest held-out loss (model selection on held-out demos)."""
+    out = Path(out)
+    return out.with_name(out.name + ".best")
+
+
 def _save(model, out: Path, family: str, opt: torch.optim.Optimizer | None = None,
           state: TrainingState | None = None) -> None:
     """``save_pretrained`` (and the optimizer / RNG state) staged beside ``out``, then committed all at once."""
@@ -256,13 +264,14 @@ def _mean(acc, metrics: dict[str, float]) -> dict[str, float]:
 
 def recover_saves(out: str | os.PathLike) -> None:
     """Finish the saves of ``OUT.last`` and ``OUT`` a kill interrupted; drop those never committed."""
-    for path in (last_checkpoint(out), Path(out)):
+    for path in (last_checkpoint(out), best_checkpoint(out), Path(out)):
         recover(journal_of(path), [staged(path)])
 
 
 def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bool = False, progress: bool = True,
           command: str = "", accelerator=None) -> dict:
-    """Train, evaluate on held-out demonstrations, save ``out`` (final) and ``out/../<name>.last`` (resume)."""
+    """Train, evaluate on held-out demonstrations, save ``out`` (final), ``out/../<name>.last`` (resume) and
+    ``out/../<name>.best`` (the evaluation with the lowest held-out loss)."""
     from tqdm.auto import tqdm
 
     if cfg.family not in FAMILIES:
@@ -332,6 +341,11 @@ def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bo
             history.append({"step": done, "heldout": held, "train_sample": _mean(acc, m),
                             "seconds": time.perf_counter() - t0})
             acc.print(json.dumps(history[-1]))
+            key = SELECTION[cfg.family]
+            if acc.is_main_process and held[key] <= min(h["heldout"][key] for h in history):
+                core.provenance = _provenance(cache, cfg, train_eps, held_eps, done, history, command, identity)
+                core.provenance["selected_by"] = f"lowest held-out {key} of the evaluations so far"
+                _save(core, best_checkpoint(out), cfg.family)
         if done % cfg.save_every == 0 or done == cfg.steps:
             rng = gather_rng(acc)  # every process's generators after this step (waits for all of them)
             if acc.is_main_process:
@@ -394,4 +408,4 @@ if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
 
 
-__all__ = ["BCConfig", "action_stats", "evaluate", "last_checkpoint", "main", "train"]
+__all__ = ["BCConfig", "action_stats", "best_checkpoint", "evaluate", "last_checkpoint", "main", "train"]
