@@ -17,7 +17,8 @@ from jnd_patch.families.policies import BCOFT, POLICY_TAG, BCOpenVLA, action_tok
 from jnd_patch.libero import demos
 from jnd_patch.testing import random_pixel_values
 from jnd_patch.training import policy_data as bc_data
-from jnd_patch.training.policy_train import BCConfig, best_checkpoint, train
+from jnd_patch.training.policy_train import SELECTION, BCConfig, best_checkpoint, train
+from jnd_patch.training.report import run_markdown
 
 h5py = pytest.importorskip("h5py")
 TASK = SimpleNamespace(name="pick_up_the_soup_and_place_it_in_the_basket", suite="libero_object", task_id=0,
@@ -117,9 +118,13 @@ def test_training_lowers_loss_and_checkpoint_reloads_identically(demo_dir: Path,
     assert json.loads((out / "config.json").read_text())[POLICY_TAG] == family
     history = model.provenance["history"]  # OUT.best: the evaluation with the lowest held-out loss
     best = (BCOFT if family == "oft" else BCOpenVLA).from_pretrained(best_checkpoint(out))
-    losses = [h["heldout"][key] for h in history]
+    losses = [h["heldout"][SELECTION[family]] for h in history]
     assert [h["step"] for h in history] == [10, 20, 30]
     assert best.provenance["step"] == history[losses.index(min(losses))]["step"]
+    page = run_markdown(out).splitlines()  # the training report reads the same history back
+    rows = [line for line in page if line.startswith("| ") and line[2].isdigit()]
+    assert [r.split(" | ")[0] for r in rows] == ["| 10", "| 20", "| 30"]
+    assert [r.endswith("| yes |") for r in rows] == [h["step"] == best.provenance["step"] for h in history]
     policy = load_policy(str(out))
     images = [np.asarray(cache.frames[0, v]) for v in range(policy.views)]
     proprio = cache.proprio[0].astype(np.float64) if policy.uses_proprio else None
@@ -223,3 +228,33 @@ def test_multi_task_cache_keeps_each_demos_instruction_and_batches_one_prompt_le
     assert np.isfinite(final["heldout"]["l1"]) and len(final["train"]) == len(final["heldout"])
     with pytest.raises(jnd_patch.JNDPatchError, match="--eval-every must be an int >= 1, got 0"):
         train(cache, BCConfig(**{**cfg.__dict__, "eval_every": 0}), tmp_path / "zero", progress=False)
+
+
+def test_gaussian_bin_targets_centre_on_the_token_and_tend_to_cross_entropy() -> None:
+    """The histogram loss: a normalised Gaussian over the 256 bins peaked at the target token; as sigma
+    shrinks the loss is the one-hot cross-entropy (an off-by-one bin offset breaks the equality)."""
+    from jnd_patch.families.openvla import ACTION_TOKEN_START, N_BINS
+    from jnd_patch.training.policy_train import gaussian_bin_targets, loss_and_metrics
+
+    tokens = torch.tensor([[ACTION_TOKEN_START, ACTION_TOKEN_START + 100, ACTION_TOKEN_START + N_BINS - 1]])
+    q = gaussian_bin_targets(tokens, 2.0)
+    assert q.shape == (1, 3, N_BINS)
+    torch.testing.assert_close(q.sum(-1), torch.ones(1, 3))
+    assert q.argmax(-1).tolist() == [[0, 100, N_BINS - 1]]
+    torch.testing.assert_close(q[0, 1, 98], q[0, 1, 102])  # symmetric around the token
+    assert 0 < q[0, 1, 103] < q[0, 1, 101] < q[0, 1, 100]
+
+    class Fixed(torch.nn.Module):  # teacher_forced_logits from fixed random logits
+        def __init__(self) -> None:
+            super().__init__()
+            self.logits = torch.randn(2, 7, 32064, generator=torch.Generator().manual_seed(0))
+
+        def teacher_forced_logits(self, *_):
+            return self.logits
+
+    target = ACTION_TOKEN_START + torch.randint(0, N_BINS, (2, 7), generator=torch.Generator().manual_seed(1))
+    inputs = {"input_ids": None, "pixel_values": None}
+    sharp, m = loss_and_metrics(Fixed(), "openvla", inputs, target, label_sigma=1e-3)
+    torch.testing.assert_close(sharp, torch.tensor(m["ce"]))
+    wide, m = loss_and_metrics(Fixed(), "openvla", inputs, target, label_sigma=3.0)
+    assert m["loss"] == float(wide) and abs(float(wide) - m["ce"]) > 1e-3

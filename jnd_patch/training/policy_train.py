@@ -35,7 +35,7 @@ from torch import nn
 from ..errors import JNDPatchError
 from ..families.interface import toy_prompt_ids
 from ..families.normalise import Normaliser
-from ..families.openvla import ACTION_DIM, EMPTY_TOKEN, NUM_ACTIONS_CHUNK
+from ..families.openvla import ACTION_DIM, ACTION_TOKEN_START, EMPTY_TOKEN, N_BINS, NUM_ACTIONS_CHUNK
 from ..families.policies import FAMILIES, POLICY_TAG, action_tokens
 from .policy_data import (
     DemoCache,
@@ -67,7 +67,7 @@ from .runtime import (
 PROG = "python -m jnd_patch.training.policy_train"
 TOLERANCE_BINS = 5
 OPTIMIZER = "optimizer.safetensors"  # in OUT.last, beside the from_pretrained files
-SELECTION = {"oft": "l1", "openvla": "ce"}  # the held-out loss that picks OUT.best (lower is better)
+SELECTION = {"oft": "l1", "openvla": "loss"}  # the held-out loss that picks OUT.best (lower is better)
 ARCHITECTURE = ("hidden", "layers", "heads", "kv_heads", "intermediate", "channels", "vision_dim")
 
 
@@ -82,6 +82,7 @@ class BCConfig:
     warmup: int = 200
     weight_decay: float = 0.01
     grad_clip: float = 1.0
+    label_sigma: float = 0.0  # OpenVLA family: Gaussian target over the action bins, in bins (0: one-hot CE)
     heldout: float = 0.1
     eval_every: int = 500
     eval_frames: int = 512
@@ -176,15 +177,28 @@ def _augmented(raw: np.ndarray, seed: int) -> torch.Tensor:
 class _Objective(nn.Module):
     """The loss as a module's forward: DDP syncs the gradients of what runs through its wrapper's forward."""
 
-    def __init__(self, model: nn.Module, family: str) -> None:
+    def __init__(self, model: nn.Module, family: str, label_sigma: float = 0.0) -> None:
         super().__init__()
-        self.model, self.family = model, family
+        self.model, self.family, self.label_sigma = model, family, label_sigma
 
     def forward(self, inputs: dict, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
-        return loss_and_metrics(self.model, self.family, inputs, target)
+        return loss_and_metrics(self.model, self.family, inputs, target, self.label_sigma)
 
 
-def loss_and_metrics(model, family: str, inputs: dict, target: torch.Tensor) -> tuple[torch.Tensor, dict]:
+def gaussian_bin_targets(tokens: torch.Tensor, sigma: float) -> torch.Tensor:
+    """(..., 256) target distributions over the action bins: a Gaussian of ``sigma`` bins around each token.
+
+    Neighbouring bins are neighbouring actions, so a near miss costs less than a far one (the
+    histogram loss of Imani & White, 2018); the argmax, and so the decoded action, stays the token's.
+    """
+    centre = (tokens - ACTION_TOKEN_START).to(torch.float32)[..., None]
+    bins = torch.arange(N_BINS, dtype=torch.float32, device=tokens.device)
+    weights = torch.exp(-0.5 * ((bins - centre) / sigma) ** 2)
+    return weights / weights.sum(-1, keepdim=True)
+
+
+def loss_and_metrics(model, family: str, inputs: dict, target: torch.Tensor,
+                     label_sigma: float = 0.0) -> tuple[torch.Tensor, dict]:
     """Training loss and what it says about the batch (token / bin accuracy, or L1)."""
     if family == "oft":
         pred = model.action_chunk(inputs["input_ids"], inputs["pixel_values"], inputs["proprio"])
@@ -194,18 +208,22 @@ def loss_and_metrics(model, family: str, inputs: dict, target: torch.Tensor) -> 
             first = (pred[:, 0, :-1] - target[:, 0, :-1]).abs().mean()
         return loss, {"l1": float(loss.detach()), "first_action_l1": float(first), "gripper_acc": float(grip)}
     logits = model.teacher_forced_logits(inputs["input_ids"], inputs["pixel_values"], target)
-    loss = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1))
+    ce = F.cross_entropy(logits.reshape(-1, logits.shape[-1]), target.reshape(-1))
+    loss = ce
+    if label_sigma > 0:  # the whole vocabulary normalises, the target mass sits on the action bins only
+        log_p = F.log_softmax(logits, -1)[..., ACTION_TOKEN_START : ACTION_TOKEN_START + N_BINS]
+        loss = -(gaussian_bin_targets(target, label_sigma) * log_p).sum(-1).mean()
     with torch.no_grad():
         pred = logits.argmax(-1)
         acc = (pred == target).float().mean()
         near = ((pred - target).abs() <= TOLERANCE_BINS).float().mean()
         grip = (pred[:, -1] == target[:, -1]).float().mean()
-    return loss, {"ce": float(loss.detach()), "token_acc": float(acc), "within5_acc": float(near),
-                  "gripper_acc": float(grip)}
+    return loss, {"loss": float(loss.detach()), "ce": float(ce.detach()), "token_acc": float(acc),
+                  "within5_acc": float(near), "gripper_acc": float(grip)}
 
 
 @torch.no_grad()
-def evaluate(model, batches: Batches, rows: np.ndarray, batch_size: int) -> dict:
+def evaluate(model, batches: Batches, rows: np.ndarray, batch_size: int, label_sigma: float = 0.0) -> dict:
     """Mean metrics over ``rows`` with the rollout's centre crop (no augmentation)."""
     model.eval()
     sums: dict[str, float] = {}
@@ -213,7 +231,7 @@ def evaluate(model, batches: Batches, rows: np.ndarray, batch_size: int) -> dict
         for i in range(0, len(group), batch_size):
             r = group[i : i + batch_size]
             _, m = loss_and_metrics(model, batches.family, batches.inputs(r),
-                                    batches.targets(r, model.action_norm))
+                                    batches.targets(r, model.action_norm), label_sigma)
             for k, v in m.items():
                 sums[k] = sums.get(k, 0.0) + v * len(r)
     model.train()
@@ -304,7 +322,7 @@ def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bo
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     if start and (last / OPTIMIZER).exists():
         state = load_training_state(last / OPTIMIZER, opt)
-    objective, opt = acc.prepare(_Objective(model, cfg.family), opt)
+    objective, opt = acc.prepare(_Objective(model, cfg.family, cfg.label_sigma), opt)
     core = acc.unwrap_model(objective).model
     batches = Batches(cache, train_rows, cfg.family, core, cfg.seed)
     if state is not None and state.rng is not None:  # the generators where the checkpoint's run left them
@@ -337,7 +355,7 @@ def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bo
         bar.set_postfix({k: f"{v:.3f}" for k, v in m.items()})
         done = step + 1
         if done % cfg.eval_every == 0 or done == cfg.steps:
-            held = evaluate(core, batches, held_eval, cfg.batch_size)
+            held = evaluate(core, batches, held_eval, cfg.batch_size, cfg.label_sigma)
             history.append({"step": done, "heldout": held, "train_sample": _mean(acc, m),
                             "seconds": time.perf_counter() - t0})
             acc.print(json.dumps(history[-1]))
@@ -353,8 +371,8 @@ def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bo
                 snapshot = TrainingState(done, rng, {"batches": batches.rng.bit_generator.state})
                 _save(core, last, cfg.family, opt, snapshot)
     bar.close()
-    final = {"heldout": evaluate(core, batches, held_eval, cfg.batch_size),
-             "train": evaluate(core, batches, train_eval, cfg.batch_size)}
+    final = {"heldout": evaluate(core, batches, held_eval, cfg.batch_size, cfg.label_sigma),
+             "train": evaluate(core, batches, train_eval, cfg.batch_size, cfg.label_sigma)}
     core.provenance = _provenance(cache, cfg, train_eps, held_eps, cfg.steps, history, command, identity)
     core.provenance["final"] = final
     if acc.is_main_process:
