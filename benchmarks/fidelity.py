@@ -32,6 +32,7 @@ import torch
 import jnd_patch
 from jnd_patch.training.data import ObservationSample, read_libero_hdf5
 from jnd_patch.training.objective import discrete_action_kl
+from jnd_patch.training.policy_data import episode_sources
 
 # metric -> (label, higher is better)
 METRICS = {"agree": ("token agreement", True), "KL": ("KL (bins)", False), "L1": ("chunk L1", False),
@@ -81,30 +82,48 @@ class Result:
 
 # ---- data ---------------------------------------------------------------------------------------
 def heldout_demos(policy_dir: str | Path) -> list[int]:
-    """The demonstrations the policy's own training held out (from its provenance)."""
+    """The episode ids the policy's own training held out (from its provenance)."""
     cfg = json.loads((Path(policy_dir) / "config.json").read_text())
     held = cfg.get("provenance", {}).get("data", {}).get("heldout_episodes")
     if not held:
-        raise SystemExit(f"{policy_dir}/config.json has no provenance.heldout_episodes; pass --demos-ids")
+        raise SystemExit(f"{policy_dir}/config.json has no provenance.heldout_episodes; pass --demo-ids")
     return [int(i) for i in held]
 
 
-def query_episodes(hdf5: str | Path, demos: Sequence[int], views: int, stride: int,
+def heldout_sources(policy_dir: str | Path, demos: str | Path) -> list[tuple[Path, int]]:
+    """(file, demo index) of the policy's held-out demonstrations in ``demos`` (a file or a directory)."""
+    cfg = json.loads((Path(policy_dir) / "config.json").read_text())
+    trained_on = cfg.get("provenance", {}).get("data", {})
+    sources = episode_sources(demos)
+    names = sorted({p.name for p, _ in sources})
+    if len(sources) != trained_on.get("demos") or names != sorted(trained_on.get("files", names)):
+        raise SystemExit(f"{demos} holds {len(sources)} demos in {names}, but {policy_dir} trained on "
+                         f"{trained_on.get('demos')} in {trained_on.get('files')}: pass the policy's own demos")
+    return [sources[i] for i in heldout_demos(policy_dir)]
+
+
+def query_episodes(sources: Sequence[tuple[Path, int]], views: int, stride: int,
                    max_queries: int | None) -> list[list[ObservationSample]]:
-    """Held-out episodes as the policy queries them: every ``stride``-th frame, at most ``max_queries``."""
-    eps: dict[int, list[ObservationSample]] = {}
-    for s in read_libero_hdf5(hdf5, views=views, every=stride, demos=demos):
-        ep = eps.setdefault(s.episode, [])
-        if max_queries is None or len(ep) < max_queries:
-            ep.append(s)
-    return [eps[k] for k in sorted(eps)]
+    """Episodes as the policy queries them: every ``stride``-th frame, at most ``max_queries``, in ``sources`` order."""
+    by_file: dict[Path, list[int]] = {}
+    for path, demo in sources:
+        by_file.setdefault(Path(path), []).append(demo)
+    eps: dict[tuple[Path, int], list[ObservationSample]] = {}
+    for path, demos in by_file.items():
+        for s in read_libero_hdf5(path, views=views, every=stride, demos=demos):
+            ep = eps.setdefault((path, s.episode), [])
+            if max_queries is None or len(ep) < max_queries:
+                ep.append(s)
+    return [eps[(Path(p), d)] for p, d in sources if (Path(p), d) in eps]
 
 
 def add_episode_arguments(p) -> None:
     """The flags that pick the policy and its held-out episodes (shared by the fidelity benchmarks)."""
     p.add_argument("--policy", required=True, help="a trained policy directory (checkpoints/bc-...)")
-    p.add_argument("--demos", required=True, help="the LIBERO HDF5 demonstration file the policy was trained on")
-    p.add_argument("--demo-ids", type=int, nargs="+", help="demos to replay (default: the policy's held-out split)")
+    p.add_argument("--demos", required=True, help="the LIBERO HDF5 demonstration file or directory the policy was "
+                                                  "trained on")
+    p.add_argument("--demo-ids", type=int, nargs="+", help="demo_i indices of one --demos file to replay (default: "
+                                                           "the policy's held-out split)")
     p.add_argument("--max-queries", type=int, default=None, help="queries per episode (default: all)")
 
 
@@ -131,8 +150,13 @@ def load_episodes(args) -> Episodes:
 
     target = load_target(args.policy)
     stride = load_policy(args.policy).chunk
-    demo_ids = args.demo_ids or heldout_demos(args.policy)
-    eps = query_episodes(args.demos, demo_ids, target.views, stride, args.max_queries)
+    if args.demo_ids:
+        if Path(args.demos).is_dir():
+            raise SystemExit("--demo-ids picks demo_i of one file: pass --demos FILE, or leave --demo-ids out")
+        demo_ids, sources = list(args.demo_ids), [(Path(args.demos), i) for i in args.demo_ids]
+    else:
+        demo_ids, sources = heldout_demos(args.policy), heldout_sources(args.policy, args.demos)
+    eps = query_episodes(sources, target.views, stride, args.max_queries)
     print(f"{args.policy}: {len(eps)} held-out demos {demo_ids}, query stride {stride}, "
           f"{sum(len(e) - 1 for e in eps)} scored pairs")
     return Episodes(target, stride, demo_ids, eps)

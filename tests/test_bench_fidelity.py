@@ -219,3 +219,47 @@ def test_bench_policy_markdown_page(bench, tmp_path):
                                        str(tmp_path / "cache"), "--frames", "3", "--markdown", str(page)]) == 0
     text = assert_results_page(page, "python benchmarks/bench_policy.py")
     assert "| heldout |" in text and "| random stand-in |" in text and "Vision dependence on 3" in text
+
+
+def test_heldout_sources_map_a_suite_policys_episode_ids_back_to_files(bench, tmp_path):
+    """A policy trained on a directory of task files names its held-out demos by cache episode id; the
+    benchmarks read them back from the right file and ``demo_i``, a torn demo (skipped by the cache, so
+    the ids no longer equal the demo indices) included. Planted bug: map id -> ``demo_{id}`` of the first
+    file, and the proprio / instruction checks fail."""
+    pytest.importorskip("h5py")
+    from types import SimpleNamespace
+
+    import h5py
+    from test_policies import _fake_result
+
+    from jnd_patch.libero import demos
+    from jnd_patch.training import policy_data
+    from jnd_patch.training.policy_train import BCConfig, train
+
+    root = tmp_path / "suite"
+    root.mkdir()
+    for t, name in enumerate(("pick_up_the_soup", "pick_up_the_milk")):
+        task = SimpleNamespace(name=name, suite="libero_object", task_id=t, instruction=name.replace("_", " "),
+                               bddl_file=f"{name}.bddl")
+        for index in range(4):
+            demos.write_demo(demos.demo_file(root, name), task, _fake_result(index, seed=10 * t))
+    with h5py.File(demos.demo_file(root, "pick_up_the_soup"), "a") as f:
+        f["data/demo_1"].attrs["complete"] = False
+    cache = policy_data.build_cache(root, tmp_path / "cache", views=2, progress=False)
+    assert cache.num_episodes == 7
+    cfg = BCConfig(family="oft", steps=1, batch_size=2, warmup=1, heldout=0.5, eval_every=1, eval_frames=4,
+                   save_every=1, hidden=32, layers=2, channels=8, vision_dim=16)
+    train(cache, cfg, tmp_path / "policy", progress=False, command="test")
+    fid = bench["fidelity"]
+    held = fid.heldout_demos(tmp_path / "policy")
+    sources = fid.heldout_sources(tmp_path / "policy", root)
+    episodes = fid.query_episodes(sources, views=2, stride=1, max_queries=None)
+    assert len(held) == len(sources) == len(episodes) >= 3
+    assert {p.name for p, _ in sources} == {"pick_up_the_soup_demo.hdf5", "pick_up_the_milk_demo.hdf5"}
+    for e, ep in zip(held, episodes, strict=True):
+        rows = cache.episode_rows(np.array([e]))
+        assert ep[0].instruction == cache.instructions[e] and len(ep) == len(rows)
+        np.testing.assert_allclose(np.stack([s.proprio for s in ep]), cache.proprio[rows], rtol=1e-6)
+    demos.write_demo(demos.demo_file(root, "pick_up_the_milk"), task, _fake_result(9))
+    with pytest.raises(SystemExit, match="pass the policy's own demos"):
+        fid.heldout_sources(tmp_path / "policy", root)

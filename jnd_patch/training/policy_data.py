@@ -43,6 +43,16 @@ def _index(files: list[Path], views: int) -> tuple[list[tuple[Path, str, int, st
     return [(s.path, n, t, s.instruction) for s in scans for n, t in s.kept.items()], hdf5.DemoReport(scans)
 
 
+def episode_sources(demos: str | os.PathLike, views: int = 2) -> list[tuple[Path, int]]:
+    """(file, demo index ``i`` of ``demo_i``) of every episode a cache of ``demos`` holds, in its episode order.
+
+    A policy's provenance names its held-out demonstrations by these episode ids; this maps them
+    back to the files (the same scan and order as ``build_cache``).
+    """
+    rows, _ = _index(demo_files(demos), views)
+    return [(p, int(name.removeprefix("demo_"))) for p, name, _, _ in rows]
+
+
 @dataclass
 class DemoCache:
     """The cache's arrays; ``frames`` is a read-only memory map."""
