@@ -144,18 +144,22 @@ class Episodes:
         return {"policy": policy, "demo_ids": self.demo_ids, "stride": self.stride, "pairs": self.pairs, **extra}
 
 
+def selected_sources(args) -> tuple[list[int], list[tuple[Path, int]]]:
+    """``--demo-ids`` of one ``--demos`` file, else the policy's held-out split: (ids, (file, demo index))."""
+    if args.demo_ids:
+        if Path(args.demos).is_dir():
+            raise SystemExit("--demo-ids picks demo_i of one file: pass --demos FILE, or leave --demo-ids out")
+        return list(args.demo_ids), [(Path(args.demos), i) for i in args.demo_ids]
+    return heldout_demos(args.policy), heldout_sources(args.policy, args.demos)
+
+
 def load_episodes(args) -> Episodes:
     from jnd_patch.families.loading import load_policy
     from jnd_patch.training.train import load_target
 
     target = load_target(args.policy)
     stride = load_policy(args.policy).chunk
-    if args.demo_ids:
-        if Path(args.demos).is_dir():
-            raise SystemExit("--demo-ids picks demo_i of one file: pass --demos FILE, or leave --demo-ids out")
-        demo_ids, sources = list(args.demo_ids), [(Path(args.demos), i) for i in args.demo_ids]
-    else:
-        demo_ids, sources = heldout_demos(args.policy), heldout_sources(args.policy, args.demos)
+    demo_ids, sources = selected_sources(args)
     eps = query_episodes(sources, target.views, stride, args.max_queries)
     print(f"{args.policy}: {len(eps)} held-out demos {demo_ids}, query stride {stride}, "
           f"{sum(len(e) - 1 for e in eps)} scored pairs")

@@ -21,7 +21,7 @@ OFT_POLICY = ROOT / "checkpoints" / "bc-oft-object0"
 def bench():
     sys.path.insert(0, str(ROOT / "benchmarks"))
     try:
-        names = ("fidelity", "bench_jnd", "bench_pareto", "bench_estimator", "bench_policy")
+        names = ("fidelity", "bench_jnd", "bench_pareto", "bench_estimator", "bench_policy", "bench_query")
         yield {name: importlib.import_module(name) for name in names}
     finally:
         sys.path.remove(str(ROOT / "benchmarks"))
@@ -263,3 +263,28 @@ def test_heldout_sources_map_a_suite_policys_episode_ids_back_to_files(bench, tm
     demos.write_demo(demos.demo_file(root, "pick_up_the_milk"), task, _fake_result(9))
     with pytest.raises(SystemExit, match="pass the policy's own demos"):
         fid.heldout_sources(tmp_path / "policy", root)
+
+
+def test_bench_query_times_every_row_on_the_same_queries(bench, demo_file, tmp_path, capsys):
+    """Every row answers the same timed queries (the first of each episode untimed); vanilla's paired
+    ratio is 1, pruning spends fewer FLOPs, and a row without vanilla, a jnd row without an estimator
+    or a threshold row without a margin is refused."""
+    bench_query = bench["bench_query"]
+    est = str(OFT_POLICY / "jnd-estimator.safetensors")
+    page = tmp_path / "query.md"
+    common = ["--policy", str(OFT_POLICY), "--demos", str(demo_file), "--demo-ids", "0", "1"]
+    assert bench_query.main([*common, "--estimator", est, "--margin", "0.5", "--passes", "1", "--rows", "none",
+                             "budgeted:0.875:jnd", "jnd_threshold:0.6:jnd", "--markdown", str(page)]) == 0
+    text = assert_results_page(page, "python benchmarks/bench_query.py")
+    rows = {line.split(" | ")[0][2:]: line.split(" | ") for line in text.splitlines() if line.startswith("| ")
+            and not line.startswith("| row") and not line.startswith("|---")}
+    assert set(rows) == {"none", "budgeted:0.875:jnd", "jnd_threshold:0.6:jnd"}
+    assert {r[1] for r in rows.values()} == {"4"}  # 2 demos x (3 queries - the untimed first)
+    assert rows["none"][3] == "1.000" and rows["none"][6] == "1.000"
+    assert float(rows["budgeted:0.875:jnd"][6]) < 0.6 and rows["budgeted:0.875:jnd"][7].startswith("0.875")
+    for bad, why in ((["--rows", "budgeted:0.875:vla_cache"], "needs none"), (["--rows", "none", "budgeted:0.875:jnd"],
+                     "pass --estimator"), (["--rows", "none", "jnd_threshold:0.6:jnd", "--estimator", est],
+                     "pass --margin"), (["--rows", "none", "budgeted:x:jnd"], "POLICY:RATIO:RANKER")):
+        with pytest.raises(SystemExit):
+            bench_query.parse_args([*common, *bad])
+        assert why in capsys.readouterr().err
