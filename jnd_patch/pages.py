@@ -95,4 +95,11 @@ def write_page(path: str | os.PathLike, title: str, body: str, command: str | No
     return path
 
 
-__all__ = ["RESULTS_DIR", "command_line", "commit", "header", "machine", "relative", "write_page"]
+def publish(text: str, markdown: str | os.PathLike | None, title: str) -> None:
+    """Print ``text``; with ``markdown`` (a script's ``--markdown PATH``) also write it as a results page."""
+    print(text)
+    if markdown:
+        print(f"page -> {write_page(markdown, title, text)}")
+
+
+__all__ = ["RESULTS_DIR", "command_line", "commit", "header", "machine", "publish", "relative", "write_page"]

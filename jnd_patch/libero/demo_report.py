@@ -18,6 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import JNDPatchError
+from ..pages import publish
 
 
 @dataclass
@@ -89,11 +90,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not files:
         raise SystemExit(f"no *_demo.hdf5 files in {out_dir}: record them with python -m jnd_patch.libero.demos")
     text = markdown([task_report(f) for f in files], collection_failures(out_dir))
-    print(text)
-    if args.markdown:
-        from ..pages import write_page
-
-        print(f"page -> {write_page(args.markdown, 'Scripted expert on the demonstration tasks', text)}")
+    publish(text, args.markdown, "Scripted expert on the demonstration tasks")
     return 0
 
 

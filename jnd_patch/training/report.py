@@ -15,6 +15,7 @@ from pathlib import Path
 
 from ..errors import JNDPatchError
 from ..families.policies import POLICY_TAG
+from ..pages import publish
 from .policy_train import SELECTION, best_checkpoint, last_checkpoint
 
 METRICS = {"oft": ("l1", "first_action_l1", "gripper_acc"), "openvla": ("loss", "ce", "token_acc",
@@ -95,11 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         text = "\n\n".join(run_markdown(r) for r in args.runs)
     except JNDPatchError as e:
         raise SystemExit(str(e)) from None
-    print(text)
-    if args.markdown:
-        from ..pages import write_page
-
-        print(f"page -> {write_page(args.markdown, 'Behaviour cloning: how the policies trained', text)}")
+    publish(text, args.markdown, "Behaviour cloning: how the policies trained")
     return 0
 
 
