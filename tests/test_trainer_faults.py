@@ -193,7 +193,7 @@ def demo_dir(tmp_path_factory) -> Path:
 def _bc_cli(demos: Path, out: Path, *, full: bool = True) -> list[str]:
     args = ["jnd_patch.training.policy_train", "--demos", str(demos), "--out", str(out), "--no-progress"]
     if full:
-        args += ["--steps", "6", "--batch-size", "4", "--warmup", "2", "--heldout", "0.25", "--eval-every", "3",
+        args += ["--steps", "6", "--batch-size", "4", "--warmup", "2", "--heldout", "0.25", "--eval-every", "6",
                  "--eval-frames", "8", "--save-every", "2", "--hidden", "32", "--layers", "2", "--channels", "8",
                  "--vision-dim", "16", "--seed", "3"]
     return args
@@ -211,12 +211,13 @@ def _bc_step(last: Path) -> int:
 
 
 @pytest.mark.parametrize("scenario", ["after-first-checkpoint", "mid-save-staged", "mid-save-replacing",
-                                      "final-save-replacing"])
+                                      "best-save-staged", "final-save-replacing"])
 def test_bc_killed_then_resumed_ends_bit_identical(demo_dir, bc_reference, tmp_path, scenario):
     out, log = tmp_path / "policy", tmp_path / "log"
     last = out.with_name("policy.last")
-    # commits: OUT.last at steps 2, 4, 6 (1-3), then the final OUT (4)
-    pause = {"mid-save-staged": "staged:2", "mid-save-replacing": "replacing:2", "final-save-replacing": "replacing:4"}
+    # commits: OUT.last at steps 2, 4 (1-2), OUT.best (the one evaluation) and OUT.last at step 6 (3-4), final OUT (5)
+    pause = {"mid-save-staged": "staged:2", "mid-save-replacing": "replacing:2", "best-save-staged": "staged:3",
+             "final-save-replacing": "replacing:5"}
     proc = _start(_bc_cli(demo_dir, out), log, pause.get(scenario))
     if scenario == "after-first-checkpoint":
         _kill_when(proc, (last / "optimizer.safetensors").exists, log)
@@ -228,12 +229,16 @@ def test_bc_killed_then_resumed_ends_bit_identical(demo_dir, bc_reference, tmp_p
         assert _bc_step(last) == 2 and (tmp_path / "policy.last.tmp").is_dir()
     elif scenario == "mid-save-replacing":  # torn: 1 of the 4 files replaced, 3 still staged, the journal says why
         assert len(list((tmp_path / "policy.last.tmp").iterdir())) == 3 and (tmp_path / "policy.last.commit").exists()
+    elif scenario == "best-save-staged":
+        assert _bc_step(last) == 4 and (tmp_path / "policy.best.tmp").is_dir()
     elif scenario == "final-save-replacing":
         assert len(list((tmp_path / "policy.tmp").iterdir())) == 2 and (tmp_path / "policy.commit").exists()
     _run(resume, log)
     assert_bit_identical(out / "model.safetensors", bc_reference / "model.safetensors")
     for name in ("model.safetensors", "optimizer.safetensors"):  # the optimizer's file holds the RNG states too
         assert_bit_identical(last / name, bc_reference.with_name("policy.last") / name)
+    assert_bit_identical(out.with_name("policy.best") / "model.safetensors",
+                         bc_reference.with_name("policy.best") / "model.safetensors")
     assert_no_leftovers(tmp_path)
 
 
