@@ -258,3 +258,42 @@ def test_gaussian_bin_targets_centre_on_the_token_and_tend_to_cross_entropy() ->
     torch.testing.assert_close(sharp, torch.tensor(m["ce"]))
     wide, m = loss_and_metrics(Fixed(), "openvla", inputs, target, label_sigma=3.0)
     assert m["loss"] == float(wide) and abs(float(wide) - m["ce"]) > 1e-3
+
+
+def test_collect_starts_from_the_policys_own_training_or_heldout_demo_states(tmp_path: Path) -> None:
+    """``collect --init-states train-demos|heldout-demos``: each task's trials start from the recorded
+    initial states of the demonstrations the policy trained on (or held out), never the benchmark's."""
+    from jnd_patch.libero.env import LiberoTask
+    from jnd_patch.training.collect import demo_state_tasks
+    from jnd_patch.training.policy_data import episode_sources
+
+    root = tmp_path / "demos"
+    root.mkdir()
+    names = ("pick_up_the_soup", "pick_up_the_milk")
+    for t, name in enumerate(names):
+        task = SimpleNamespace(name=name, suite="libero_object", task_id=t, instruction=name.replace("_", " "),
+                               bddl_file=f"{name}.bddl")
+        for i in range(4):
+            demos.write_demo(demos.demo_file(root, name), task, _fake_result(i, seed=100 * t))
+    cache = bc_data.build_cache(root, tmp_path / "cache", views=2, progress=False)
+    cfg = BCConfig(family="oft", steps=1, batch_size=2, warmup=1, heldout=0.5, eval_every=1, eval_frames=4,
+                   save_every=1, hidden=32, layers=2, channels=8, vision_dim=16)
+    train(cache, cfg, tmp_path / "policy", progress=False, command="test")
+    held = set(json.loads((tmp_path / "policy" / "config.json").read_text())["provenance"]["data"]["heldout_episodes"])
+    tasks = [LiberoTask("libero_object", t, name, name.replace("_", " "), "x.bddl", np.zeros((50, 5)))
+             for t, name in enumerate(names)]
+    sources = episode_sources(root)
+    for heldout in (False, True):
+        want = {name: [_fake_result(d, seed=100 * t)["data"]["init_state"] for e, (p, d) in enumerate(sources)
+                       if p.name.startswith(name) and (e in held) == heldout] for t, name in enumerate(names)}
+        fewest = min(len(v) for v in want.values())
+        assert fewest >= 1  # the seeded split leaves both tasks demos on each side
+        got = demo_state_tasks(tasks, tmp_path / "policy", root, heldout=heldout, trials=fewest)
+        for task, name in zip(got, names, strict=True):
+            np.testing.assert_array_equal(task.init_states, np.stack(want[name][:fewest]))
+            assert task.num_trials == fewest and task.instruction == name.replace("_", " ")
+        with pytest.raises(jnd_patch.JNDPatchError, match=f"pass --trials {fewest} or less"):
+            demo_state_tasks(tasks, tmp_path / "policy", root, heldout=heldout, trials=fewest + 5)
+    wrong = [LiberoTask("libero_object", 0, names[0], "x", "x.bddl", np.zeros((50, 7)))]
+    with pytest.raises(jnd_patch.JNDPatchError, match="demos of another task"):
+        demo_state_tasks(wrong, tmp_path / "policy", root, heldout=False, trials=1)

@@ -9,7 +9,7 @@ from importlib import import_module
 from typing import Any
 
 _WHERE = {
-    "LiberoTask": "env", "load_tasks": "env",
+    "LiberoTask": "env", "load_tasks": "env", "with_demo_states": "env",
     "SUITES": "protocol", "postprocess_gripper": "protocol", "preprocess_image": "protocol", "suite_spec": "protocol",
     "EpisodeResult": "episode", "Observation": "episode", "run_episode": "episode",
     "RolloutConfig": "config", "Setting": "config", "merge_results": "run", "run_rollouts": "run",

@@ -9,6 +9,7 @@ proprio state. Estimators are trained on the vanilla policy's own observations (
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import time
 from collections.abc import Sequence
@@ -20,9 +21,12 @@ import torch
 from ..errors import JNDPatchError
 from .data import ShardWriter
 
+INIT_STATES = ("benchmark", "train-demos", "heldout-demos")
+
 
 def collect(policy, tasks: Sequence, trials: Sequence[int], out_dir: str | os.PathLike, *,
-            max_steps: int | None = None, every: int = 1, shard_size: int = 256, progress: bool = True) -> dict:
+            max_steps: int | None = None, every: int = 1, shard_size: int = 256, progress: bool = True,
+            init_states: str = "benchmark") -> dict:
     """Roll out ``policy`` on every (task, trial); write every ``every``-th query. Returns a summary."""
     from tqdm.auto import tqdm
 
@@ -31,7 +35,8 @@ def collect(policy, tasks: Sequence, trials: Sequence[int], out_dir: str | os.Pa
     if every < 1:
         raise JNDPatchError(f"every must be >= 1, got {every}")
     desc = {"source": "libero-rollout", "model": policy.name, "suites": sorted({t.suite for t in tasks}),
-            "tasks": [t.task_id for t in tasks], "trials": list(trials), "max_steps": max_steps, "every": every}
+            "tasks": [t.task_id for t in tasks], "trials": list(trials), "init_states": init_states,
+            "max_steps": max_steps, "every": every}
     summary = {"episodes": 0, "successes": 0, "observations": 0, "seconds": 0.0}
     t0 = time.perf_counter()
     bar = tqdm(total=len(tasks) * len(trials), unit="episode", disable=not progress, desc="collect")
@@ -62,6 +67,41 @@ def collect(policy, tasks: Sequence, trials: Sequence[int], out_dir: str | os.Pa
     return summary
 
 
+def demo_state_tasks(tasks: Sequence, policy_dir: str | os.PathLike, demos: str | os.PathLike, *, heldout: bool,
+                     trials: int) -> list:
+    """``tasks`` started from the first ``trials`` initial states of the policy's training (or held-out)
+    demonstrations of each task: fresh placements, never the benchmark's fixed states."""
+    from ..libero import with_demo_states
+    from ..libero.hdf5 import FILE_SUFFIX
+    from .policy_data import episode_sources
+
+    config = Path(policy_dir) / "config.json"
+    data = json.loads(config.read_text()).get("provenance", {}).get("data", {}) if config.exists() else {}
+    if "heldout_episodes" not in data:
+        raise JNDPatchError(f"{policy_dir} names no training split (provenance.data.heldout_episodes): "
+                            "--init-states *-demos needs a python -m jnd_patch.training.policy_train checkpoint")
+    sources = episode_sources(demos)
+    if len(sources) != data.get("demos"):
+        raise JNDPatchError(f"{demos} holds {len(sources)} demos but {policy_dir} trained on {data.get('demos')}: "
+                            "pass the policy's own demonstration directory")
+    held = set(data["heldout_episodes"])
+    picked: dict[str, list[int]] = {}
+    for e, (path, demo) in enumerate(sources):
+        if (e in held) == heldout:
+            picked.setdefault(path.name, []).append(demo)
+    split = "held-out" if heldout else "training"
+    out = []
+    for task in tasks:
+        name = f"{task.name}{FILE_SUFFIX}"
+        have = len(picked.get(name, []))
+        if have < trials:
+            fewest = min(len(picked.get(f"{t.name}{FILE_SUFFIX}", [])) for t in tasks)
+            raise JNDPatchError(f"{demos} has {have} {split} demonstrations of {task.suite} task {task.task_id} "
+                                f"({name}), fewer than --trials {trials}: pass --trials {fewest} or less")
+        out.append(with_demo_states(task, Path(demos) / name, picked[name][:trials]))
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     from ..families.loading import load_policy
     from ..libero import load_tasks
@@ -71,6 +111,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--suite", required=True, help="libero_spatial, libero_object, libero_goal or libero_10")
     p.add_argument("--task-ids", type=int, nargs="+", default=None, help="task ids (default: all)")
     p.add_argument("--trials", type=int, default=1, help="initial states 0..n-1 per task")
+    p.add_argument("--init-states", choices=INIT_STATES, default="benchmark",
+                   help="benchmark: the suite's fixed initial states; train-demos / heldout-demos: those of the "
+                        "demonstrations in --demos that the policy (a policy_train checkpoint) trained on / held out")
+    p.add_argument("--demos", default=None, help="the policy's demonstration directory (with --init-states *-demos)")
     p.add_argument("--max-steps", type=int, default=None, help="policy steps per episode (default: the suite's)")
     p.add_argument("--every", type=int, default=1, help="keep every k-th model query")
     p.add_argument("--out", required=True, help="empty directory for the shards")
@@ -84,8 +128,14 @@ def main(argv: Sequence[str] | None = None) -> int:
         torch.set_num_threads(1)  # the simulator renders on the same cores (see jnd_patch.libero.run)
     policy = load_policy(args.model, device=args.device, suite=args.suite)
     tasks = load_tasks(args.suite, args.task_ids)
+    if args.init_states != "benchmark":
+        if args.demos is None:
+            raise JNDPatchError(f"--init-states {args.init_states} reads the demonstrations' states: pass --demos DIR")
+        tasks = demo_state_tasks(tasks, args.model, args.demos, heldout=args.init_states == "heldout-demos",
+                                 trials=args.trials)
+    states = args.init_states if args.init_states == "benchmark" else f"{args.init_states} of {Path(args.demos).name}"
     summary = collect(policy, tasks, list(range(args.trials)), args.out, max_steps=args.max_steps, every=args.every,
-                      shard_size=args.shard_size, progress=not args.no_progress)
+                      shard_size=args.shard_size, progress=not args.no_progress, init_states=states)
     print(f"{summary['observations']} observations from {summary['episodes']} episodes "
           f"({summary['successes']} successful) in {summary['seconds']:.0f} s -> {Path(args.out)}")
     return 0
@@ -95,4 +145,4 @@ if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
 
 
-__all__ = ["collect", "main"]
+__all__ = ["collect", "demo_state_tasks", "main"]
