@@ -30,9 +30,10 @@ import numpy as np
 import torch
 
 import jnd_patch
+from jnd_patch.errors import DemoFileError
 from jnd_patch.training.data import ObservationSample, read_libero_hdf5
 from jnd_patch.training.objective import discrete_action_kl
-from jnd_patch.training.policy_data import episode_sources
+from jnd_patch.training.policy_data import policy_split
 
 # metric -> (label, higher is better)
 METRICS = {"agree": ("token agreement", True), "KL": ("KL (bins)", False), "L1": ("chunk L1", False),
@@ -92,14 +93,10 @@ def heldout_demos(policy_dir: str | Path) -> list[int]:
 
 def heldout_sources(policy_dir: str | Path, demos: str | Path) -> list[tuple[Path, int]]:
     """(file, demo index) of the policy's held-out demonstrations in ``demos`` (a file or a directory)."""
-    cfg = json.loads((Path(policy_dir) / "config.json").read_text())
-    trained_on = cfg.get("provenance", {}).get("data", {})
-    sources = episode_sources(demos)
-    names = sorted({p.name for p, _ in sources})
-    if len(sources) != trained_on.get("demos") or names != sorted(trained_on.get("files", names)):
-        raise SystemExit(f"{demos} holds {len(sources)} demos in {names}, but {policy_dir} trained on "
-                         f"{trained_on.get('demos')} in {trained_on.get('files')}: pass the policy's own demos")
-    return [sources[i] for i in heldout_demos(policy_dir)]
+    try:
+        return policy_split(policy_dir, demos)["heldout"]
+    except DemoFileError as exc:
+        raise SystemExit(str(exc)) from None
 
 
 def query_episodes(sources: Sequence[tuple[Path, int]], views: int, stride: int,

@@ -294,6 +294,17 @@ def test_collect_starts_from_the_policys_own_training_or_heldout_demo_states(tmp
             assert task.num_trials == fewest and task.instruction == name.replace("_", " ")
         with pytest.raises(jnd_patch.JNDPatchError, match=f"pass --trials {fewest} or less"):
             demo_state_tasks(tasks, tmp_path / "policy", root, heldout=heldout, trials=fewest + 5)
+    # the estimator's expert frames: the same training split, converted per file
+    from jnd_patch.training.data import convert_libero_hdf5, read_shard
+
+    split = bc_data.policy_split(tmp_path / "policy", root)
+    shards = convert_libero_hdf5(bc_data.demo_files(root), tmp_path / "shards", views=2,
+                                 demos=bc_data.by_file(split["train"]))
+    rows = [r for p in shards for r in read_shard(p)]
+    train_rows = cache.episode_rows(np.array(sorted(set(range(cache.num_episodes)) - held)))
+    assert len(rows) == len(train_rows) == 12 * len(split["train"])
+    np.testing.assert_allclose(np.sort(np.stack([r.proprio for r in rows]), 0), np.sort(cache.proprio[train_rows], 0),
+                               rtol=1e-6)
     wrong = [LiberoTask("libero_object", 0, names[0], "x", "x.bddl", np.zeros((50, 7)))]
     with pytest.raises(jnd_patch.JNDPatchError, match="demos of another task"):
         demo_state_tasks(wrong, tmp_path / "policy", root, heldout=False, trials=1)

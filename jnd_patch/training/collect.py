@@ -9,7 +9,6 @@ proprio state. Estimators are trained on the vanilla policy's own observations (
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from collections.abc import Sequence
@@ -73,22 +72,9 @@ def demo_state_tasks(tasks: Sequence, policy_dir: str | os.PathLike, demos: str 
     demonstrations of each task: fresh placements, never the benchmark's fixed states."""
     from ..libero import with_demo_states
     from ..libero.hdf5 import FILE_SUFFIX
-    from .policy_data import episode_sources
+    from .policy_data import by_file, policy_split
 
-    config = Path(policy_dir) / "config.json"
-    data = json.loads(config.read_text()).get("provenance", {}).get("data", {}) if config.exists() else {}
-    if "heldout_episodes" not in data:
-        raise JNDPatchError(f"{policy_dir} names no training split (provenance.data.heldout_episodes): "
-                            "--init-states *-demos needs a python -m jnd_patch.training.policy_train checkpoint")
-    sources = episode_sources(demos)
-    if len(sources) != data.get("demos"):
-        raise JNDPatchError(f"{demos} holds {len(sources)} demos but {policy_dir} trained on {data.get('demos')}: "
-                            "pass the policy's own demonstration directory")
-    held = set(data["heldout_episodes"])
-    picked: dict[str, list[int]] = {}
-    for e, (path, demo) in enumerate(sources):
-        if (e in held) == heldout:
-            picked.setdefault(path.name, []).append(demo)
+    picked = by_file(policy_split(policy_dir, demos)["heldout" if heldout else "train"])
     split = "held-out" if heldout else "training"
     out = []
     for task in tasks:

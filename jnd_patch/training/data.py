@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -284,10 +284,11 @@ def _observations(scan: hdf5.FileScan, views: int, every: int, offset: int, crop
 
 def convert_libero_hdf5(paths: Sequence[str | os.PathLike], out_dir: str | os.PathLike, *, views: int = 1,
                         every: int = 1, crop: bool = True, shard_size: int = 256,
-                        demos: Sequence[int] | None = None) -> list[Path]:
+                        demos: Sequence[int] | Mapping[str, Sequence[int]] | None = None) -> list[Path]:
     """LIBERO demonstration files -> observation shards (episode ids unique across files).
 
-    ``demos``: keep only these demo indices of every file (see :func:`read_libero_hdf5`). Every
+    ``demos``: keep only these demo indices of every file (see :func:`read_libero_hdf5`), or per
+    file name (``policy_data.by_file`` of a policy's split; a file not named keeps none). Every
     file is checked before a shard is written, and files of one task must agree on its
     instruction (``jnd_patch.libero.hdf5.check_tasks``); skipped demonstrations are warned about
     and listed in the shards' description (``skipped``: ``"<file>:<demo>" -> reason``).
@@ -295,13 +296,19 @@ def convert_libero_hdf5(paths: Sequence[str | os.PathLike], out_dir: str | os.Pa
     if views not in (1, 2) or every < 1:
         raise JNDPatchError(f"views must be 1 or 2 and every >= 1, got views={views}, every={every}")
     scans = [hdf5.scan_file(p, views=views) for p in paths]
-    if demos is not None:
+    if isinstance(demos, Mapping):
+        scans = [s.select(demos.get(Path(s.path).name, ())) for s in scans]
+    elif demos is not None:
         scans = [s.select(demos) for s in scans]
     hdf5.check_tasks(scans)
     report = hdf5.DemoReport(scans)
     report.announce()
+    if isinstance(demos, Mapping):
+        picked = {k: sorted(int(i) for i in v) for k, v in demos.items()}
+    else:
+        picked = None if demos is None else sorted(int(i) for i in demos)
     desc = {"source": "libero-hdf5", "files": [Path(p).name for p in paths], "views": views, "every": every,
-            "crop": crop, "demos": None if demos is None else sorted(int(i) for i in demos)}
+            "crop": crop, "demos": picked}
     if report.skipped:
         desc["skipped"] = report.skipped
     offset = 0

@@ -53,6 +53,34 @@ def episode_sources(demos: str | os.PathLike, views: int = 2) -> list[tuple[Path
     return [(p, int(name.removeprefix("demo_"))) for p, name, _, _ in rows]
 
 
+def policy_split(policy_dir: str | os.PathLike, demos: str | os.PathLike) -> dict[str, list[tuple[Path, int]]]:
+    """The demonstrations a ``policy_train`` checkpoint trained on and held out, as (file, demo index).
+
+    ``"train"`` in the cache's order, ``"heldout"`` in the provenance's; ``demos`` must be the
+    checkpoint's own (the same files and count), else DemoFileError names the difference.
+    """
+    config = Path(policy_dir) / "config.json"
+    data = json.loads(config.read_text()).get("provenance", {}).get("data", {}) if config.exists() else {}
+    if "heldout_episodes" not in data:
+        raise DemoFileError(f"{policy_dir} names no training split (provenance.data.heldout_episodes): "
+                            "not a python -m jnd_patch.training.policy_train checkpoint")
+    sources = episode_sources(demos)
+    names = sorted({p.name for p, _ in sources})
+    if len(sources) != data.get("demos") or names != sorted(data.get("files", names)):
+        raise DemoFileError(f"{demos} holds {len(sources)} demos in {len(names)} file(s), but {policy_dir} trained "
+                            f"on {data.get('demos')} in {len(data.get('files', []))}: pass the policy's own demos")
+    held = [int(e) for e in data["heldout_episodes"]]
+    return {"train": [s for e, s in enumerate(sources) if e not in set(held)], "heldout": [sources[e] for e in held]}
+
+
+def by_file(sources: list[tuple[Path, int]]) -> dict[str, list[int]]:
+    """(file, demo index) pairs -> file name -> demo indices, in order (``convert_libero_hdf5``'s ``demos``)."""
+    out: dict[str, list[int]] = {}
+    for path, demo in sources:
+        out.setdefault(Path(path).name, []).append(demo)
+    return out
+
+
 @dataclass
 class DemoCache:
     """The cache's arrays; ``frames`` is a read-only memory map."""
