@@ -31,9 +31,9 @@ import torch
 
 import jnd_patch
 from jnd_patch.errors import DemoFileError
+from jnd_patch.libero.splits import policy_split
 from jnd_patch.training.data import ObservationSample, read_libero_hdf5
 from jnd_patch.training.objective import discrete_action_kl
-from jnd_patch.training.policy_data import policy_split
 
 # metric -> (label, higher is better)
 METRICS = {"agree": ("token agreement", True), "KL": ("KL (bins)", False), "L1": ("chunk L1", False),

@@ -264,8 +264,8 @@ def test_collect_starts_from_the_policys_own_training_or_heldout_demo_states(tmp
     """``collect --init-states train-demos|heldout-demos``: each task's trials start from the recorded
     initial states of the demonstrations the policy trained on (or held out), never the benchmark's."""
     from jnd_patch.libero.env import LiberoTask
+    from jnd_patch.libero.splits import by_file, demo_files, episode_sources, policy_split
     from jnd_patch.training.collect import demo_state_tasks
-    from jnd_patch.training.policy_data import episode_sources
 
     root = tmp_path / "demos"
     root.mkdir()
@@ -297,9 +297,9 @@ def test_collect_starts_from_the_policys_own_training_or_heldout_demo_states(tmp
     # the estimator's expert frames: the same training split, converted per file
     from jnd_patch.training.data import convert_libero_hdf5, read_shard
 
-    split = bc_data.policy_split(tmp_path / "policy", root)
-    shards = convert_libero_hdf5(bc_data.demo_files(root), tmp_path / "shards", views=2,
-                                 demos=bc_data.by_file(split["train"]))
+    split = policy_split(tmp_path / "policy", root)
+    shards = convert_libero_hdf5(demo_files(root), tmp_path / "shards", views=2,
+                                 demos=by_file(split["train"]))
     rows = [r for p in shards for r in read_shard(p)]
     train_rows = cache.episode_rows(np.array(sorted(set(range(cache.num_episodes)) - held)))
     assert len(rows) == len(train_rows) == 12 * len(split["train"])

@@ -72,7 +72,7 @@ def demo_state_tasks(tasks: Sequence, policy_dir: str | os.PathLike, demos: str 
     demonstrations of each task: fresh placements, never the benchmark's fixed states."""
     from ..libero import with_demo_states
     from ..libero.hdf5 import FILE_SUFFIX
-    from .policy_data import by_file, policy_split
+    from ..libero.splits import by_file, policy_split
 
     picked = by_file(policy_split(policy_dir, demos)["heldout" if heldout else "train"])
     split = "held-out" if heldout else "training"

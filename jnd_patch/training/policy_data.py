@@ -23,62 +23,10 @@ import torch.nn.functional as F
 from ..errors import DemoFileError, JNDPatchError
 from ..families.openvla import frames_to_pixel_values
 from ..libero import hdf5, protocol
+from ..libero.splits import demo_files, usable_demos
 
 CACHE_FORMAT = "bc-cache/1"
 SIDE = protocol.MODEL_RESOLUTION
-
-
-def demo_files(demos: str | os.PathLike) -> list[Path]:
-    path = Path(demos)
-    files = sorted(path.glob("*.hdf5")) if path.is_dir() else [path]
-    if not files or not all(f.exists() for f in files):
-        raise DemoFileError(f"no LIBERO demonstration files (*.hdf5) at {path}")
-    return files
-
-
-def _index(files: list[Path], views: int) -> tuple[list[tuple[Path, str, int, str]], hdf5.DemoReport]:
-    """(file, demo name, length, instruction) of every usable demonstration, in a fixed order, and the report."""
-    scans = [hdf5.scan_file(p, views=views, actions=True, proprio=True) for p in files]
-    hdf5.check_tasks(scans)
-    return [(s.path, n, t, s.instruction) for s in scans for n, t in s.kept.items()], hdf5.DemoReport(scans)
-
-
-def episode_sources(demos: str | os.PathLike, views: int = 2) -> list[tuple[Path, int]]:
-    """(file, demo index ``i`` of ``demo_i``) of every episode a cache of ``demos`` holds, in its episode order.
-
-    A policy's provenance names its held-out demonstrations by these episode ids; this maps them
-    back to the files (the same scan and order as ``build_cache``).
-    """
-    rows, _ = _index(demo_files(demos), views)
-    return [(p, int(name.removeprefix("demo_"))) for p, name, _, _ in rows]
-
-
-def policy_split(policy_dir: str | os.PathLike, demos: str | os.PathLike) -> dict[str, list[tuple[Path, int]]]:
-    """The demonstrations a ``policy_train`` checkpoint trained on and held out, as (file, demo index).
-
-    ``"train"`` in the cache's order, ``"heldout"`` in the provenance's; ``demos`` must be the
-    checkpoint's own (the same files and count), else DemoFileError names the difference.
-    """
-    config = Path(policy_dir) / "config.json"
-    data = json.loads(config.read_text()).get("provenance", {}).get("data", {}) if config.exists() else {}
-    if "heldout_episodes" not in data:
-        raise DemoFileError(f"{policy_dir} names no training split (provenance.data.heldout_episodes): "
-                            "not a python -m jnd_patch.training.policy_train checkpoint")
-    sources = episode_sources(demos)
-    names = sorted({p.name for p, _ in sources})
-    if len(sources) != data.get("demos") or names != sorted(data.get("files", names)):
-        raise DemoFileError(f"{demos} holds {len(sources)} demos in {len(names)} file(s), but {policy_dir} trained "
-                            f"on {data.get('demos')} in {len(data.get('files', []))}: pass the policy's own demos")
-    held = [int(e) for e in data["heldout_episodes"]]
-    return {"train": [s for e, s in enumerate(sources) if e not in set(held)], "heldout": [sources[e] for e in held]}
-
-
-def by_file(sources: list[tuple[Path, int]]) -> dict[str, list[int]]:
-    """(file, demo index) pairs -> file name -> demo indices, in order (``convert_libero_hdf5``'s ``demos``)."""
-    out: dict[str, list[int]] = {}
-    for path, demo in sources:
-        out.setdefault(Path(path).name, []).append(demo)
-    return out
 
 
 @dataclass
@@ -121,7 +69,7 @@ def build_cache(demos: str | os.PathLike, cache_dir: str | os.PathLike, views: i
     from tqdm.auto import tqdm
 
     files = demo_files(demos)
-    rows, report = _index(files, views)
+    rows, report = usable_demos(files, views)
     report.announce(echo=progress)
     if not rows:
         raise DemoFileError(f"no usable demonstrations in {demos}: {report.line()}")
@@ -229,5 +177,5 @@ def frames_tensor(frames_u8: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(frames_u8)).permute(0, 1, 4, 2, 3).float() / 255.0
 
 
-__all__ = ["DemoCache", "build_cache", "center_cropped", "colour_jitter", "demo_files", "frames_tensor",
+__all__ = ["DemoCache", "build_cache", "center_cropped", "colour_jitter", "frames_tensor",
            "load_cache", "random_crop", "split_episodes", "to_pixel_values"]
