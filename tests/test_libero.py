@@ -582,3 +582,28 @@ def test_wilson_interval_matches_hand_values():
     assert abs(lo - 10.77893) < 1e-3 and abs(hi - 60.32268) < 1e-3  # textbook 3/10 at z = 1.96
     assert tables.wilson_interval(0, 20)[0] == 0.0 and tables.wilson_interval(20, 20)[1] == 100.0
     assert all(map(math.isnan, tables.wilson_interval(0, 0)))
+
+
+def test_init_states_from_demos_are_other_episodes(tmp_path, monkeypatch):
+    """``--init-states heldout-demos:DIR`` hands the tasks to ``with_init_states`` (the split itself is
+    tested in test_policies.py) and keys its episodes apart from the benchmark's, so validation
+    rollouts never merge into a benchmark row; a malformed value is refused before anything loads."""
+    _fake_suites(monkeypatch, tasks_per_suite=1, trials=2)
+    asked = []
+
+    def fake_with_init_states(tasks, init_states, policy_dir, trials):
+        asked.append((init_states, policy_dir, trials))
+        return list(tasks)
+
+    monkeypatch.setattr("jnd_patch.libero.run.with_init_states", fake_with_init_states)
+    base = dict(model="tiny", trials=2, policies=["none"], max_steps=3, out=tmp_path, progress=False)
+    run_rollouts(RolloutConfig(**base))
+    run_rollouts(RolloutConfig(**base, init_states="heldout-demos:demos"))
+    assert asked == [("benchmark", "tiny", 2), ("heldout-demos:demos", "tiny", 2)]
+    recs = records.read_records(tmp_path)
+    assert len(recs) == 4 and len({r["key"] for r in recs}) == 4
+    assert sorted(r["fingerprint"].get("init_states", "benchmark") for r in recs) == [
+        "benchmark", "benchmark", "heldout-demos:demos", "heldout-demos:demos"]
+    assert len({r["base_id"] for r in recs}) == 2  # two vanilla rows, one per set of initial states
+    with pytest.raises(JNDPatchError, match="--init-states 'heldout': use one of"):
+        run_rollouts(RolloutConfig(**{**base, "init_states": "heldout"}))

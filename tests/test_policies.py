@@ -261,11 +261,10 @@ def test_gaussian_bin_targets_centre_on_the_token_and_tend_to_cross_entropy() ->
 
 
 def test_collect_starts_from_the_policys_own_training_or_heldout_demo_states(tmp_path: Path) -> None:
-    """``collect --init-states train-demos|heldout-demos``: each task's trials start from the recorded
+    """``--init-states train-demos|heldout-demos`` (collect, rollouts): each task's trials start from the recorded
     initial states of the demonstrations the policy trained on (or held out), never the benchmark's."""
     from jnd_patch.libero.env import LiberoTask
-    from jnd_patch.libero.splits import by_file, demo_files, episode_sources, policy_split
-    from jnd_patch.training.collect import demo_state_tasks
+    from jnd_patch.libero.splits import by_file, demo_files, demo_state_tasks, episode_sources, policy_split
 
     root = tmp_path / "demos"
     root.mkdir()

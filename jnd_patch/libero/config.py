@@ -17,6 +17,7 @@ from ..patch import PatchSettings
 from ..rankers import RANKERS
 from . import protocol
 from .records import parse_shard
+from .splits import parse_init_states
 
 VANILLA = "none"
 
@@ -64,6 +65,10 @@ class RolloutConfig:
     task_ids: list[int] | None = field(default=None, metadata=flag(
         nargs="+", type=int, help="task indices (default: all)"))
     trials: int = field(default=protocol.TRIALS_PER_TASK, metadata=flag(help="trials per task (initial states)"))
+    init_states: str = field(default="benchmark", metadata=flag(
+        help="benchmark (the suite's fixed initial states) | train-demos:DIR | heldout-demos:DIR (those of the "
+        "demonstrations in DIR that --model, a policy_train checkpoint, trained on / held out: validation "
+        "rollouts that leave the benchmark's states unseen)"))
     policies: list[str] = field(default_factory=lambda: ["strict_guarded"], metadata=flag(
         "--policy", nargs="+", help="none (vanilla) | soft | strict_guarded | jnd_threshold (--ratio is its cap; "
         "--option margin=ALPHA) | budgeted; several to compare"))
@@ -109,6 +114,7 @@ def check_config(cfg: RolloutConfig) -> None:
     options, the estimator files, counts."""
     for suite in cfg.suites:
         protocol.suite_spec(suite)
+    parse_init_states(cfg.init_states)
     if not cfg.policies:
         raise JNDPatchError("--policy: name at least one of none, soft, strict_guarded, jnd_threshold, budgeted")
     compress = [s for s in cfg.settings() if s.policy != VANILLA]

@@ -39,6 +39,7 @@ from .records import (
     read_records,
     shard_file,
 )
+from .splits import with_init_states
 from .tables import TINY_WARNING, markdown, row_warnings, summarize, write_results
 
 
@@ -161,7 +162,8 @@ class Rollout:
     # ---- the loop -----------------------------------------------------------------------
     def run(self) -> list[dict[str, Any]]:
         cfg = self.cfg
-        tasks = {s: load_tasks(s, cfg.task_ids) for s in cfg.suites}
+        tasks = {s: with_init_states(load_tasks(s, cfg.task_ids), cfg.init_states, expand(cfg.model, s), cfg.trials)
+                 for s in cfg.suites}
         for s, ts in tasks.items():
             for t in ts:
                 if cfg.trials > t.num_trials:
@@ -231,6 +233,8 @@ class Rollout:
         dtype = policy_dtype(expand(self.cfg.model, suite), self.device, self.dtype)  # what actually runs
         base = {"dtype": str(dtype).removeprefix("torch."), "device": self.device.type,
                 "max_steps": self.cfg.max_steps, "seed": self.cfg.seed}
+        if self.cfg.init_states != "benchmark":  # other initial states: other episodes (benchmark keys unchanged)
+            base["init_states"] = self.cfg.init_states
         row, full = dict(base), dict(base)
         if s.policy != VANILLA:
             options = {k: repr(v) for k, v in sorted(self.cfg.options.items())}

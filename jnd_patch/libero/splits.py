@@ -11,10 +11,12 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
 
-from ..errors import DemoFileError
+from ..errors import DemoFileError, JNDPatchError
 from . import hdf5
+from .env import LiberoTask, with_demo_states
 
 
 def demo_files(demos: str | os.PathLike) -> list[Path]:
@@ -71,4 +73,45 @@ def by_file(sources: list[tuple[Path, int]]) -> dict[str, list[int]]:
     return out
 
 
-__all__ = ["by_file", "demo_files", "episode_sources", "policy_split", "usable_demos"]
+INIT_STATES = ("benchmark", "train-demos:DIR", "heldout-demos:DIR")
+
+
+def parse_init_states(text: str) -> tuple[str, str | None]:
+    """``--init-states``: ``benchmark`` -> ("benchmark", None); ``train-demos:DIR`` / ``heldout-demos:DIR`` ->
+    (split, DIR), the initial states of the demonstrations in DIR the policy trained on / held out."""
+    kind, _, demos = text.partition(":")
+    if text == "benchmark" or (kind in ("train-demos", "heldout-demos") and demos):
+        return kind, demos or None
+    raise JNDPatchError(f"--init-states {text!r}: use one of {', '.join(INIT_STATES)} (DIR: the directory of "
+                        "demonstrations the policy was trained on)")
+
+
+def with_init_states(tasks: Sequence[LiberoTask], init_states: str, policy_dir: str | os.PathLike,
+                     trials: int) -> list[LiberoTask]:
+    """``tasks`` as ``--init-states`` asks: unchanged for ``benchmark``, else ``demo_state_tasks``."""
+    kind, demos = parse_init_states(init_states)
+    if kind == "benchmark":
+        return list(tasks)
+    return demo_state_tasks(tasks, policy_dir, demos, heldout=kind == "heldout-demos", trials=trials)
+
+
+def demo_state_tasks(tasks: Sequence[LiberoTask], policy_dir: str | os.PathLike, demos: str | os.PathLike, *,
+                     heldout: bool, trials: int) -> list[LiberoTask]:
+    """``tasks`` started from the first ``trials`` initial states of the policy's training (or held-out)
+    demonstrations of each task: fresh placements, never the benchmark's fixed states."""
+    picked = by_file(policy_split(policy_dir, demos)["heldout" if heldout else "train"])
+    split = "held-out" if heldout else "training"
+    out = []
+    for task in tasks:
+        name = f"{task.name}{hdf5.FILE_SUFFIX}"
+        have = len(picked.get(name, []))
+        if have < trials:
+            fewest = min(len(picked.get(f"{t.name}{hdf5.FILE_SUFFIX}", [])) for t in tasks)
+            raise JNDPatchError(f"{demos} has {have} {split} demonstrations of {task.suite} task {task.task_id} "
+                                f"({name}), fewer than --trials {trials}: pass --trials {fewest} or less")
+        out.append(with_demo_states(task, Path(demos) / name, picked[name][:trials]))
+    return out
+
+
+__all__ = ["INIT_STATES", "by_file", "demo_files", "demo_state_tasks", "episode_sources", "parse_init_states",
+           "policy_split", "usable_demos", "with_init_states"]

@@ -20,8 +20,6 @@ import torch
 from ..errors import JNDPatchError
 from .data import ShardWriter
 
-INIT_STATES = ("benchmark", "train-demos", "heldout-demos")
-
 
 def collect(policy, tasks: Sequence, trials: Sequence[int], out_dir: str | os.PathLike, *,
             max_steps: int | None = None, every: int = 1, shard_size: int = 256, progress: bool = True,
@@ -66,41 +64,19 @@ def collect(policy, tasks: Sequence, trials: Sequence[int], out_dir: str | os.Pa
     return summary
 
 
-def demo_state_tasks(tasks: Sequence, policy_dir: str | os.PathLike, demos: str | os.PathLike, *, heldout: bool,
-                     trials: int) -> list:
-    """``tasks`` started from the first ``trials`` initial states of the policy's training (or held-out)
-    demonstrations of each task: fresh placements, never the benchmark's fixed states."""
-    from ..libero import with_demo_states
-    from ..libero.hdf5 import FILE_SUFFIX
-    from ..libero.splits import by_file, policy_split
-
-    picked = by_file(policy_split(policy_dir, demos)["heldout" if heldout else "train"])
-    split = "held-out" if heldout else "training"
-    out = []
-    for task in tasks:
-        name = f"{task.name}{FILE_SUFFIX}"
-        have = len(picked.get(name, []))
-        if have < trials:
-            fewest = min(len(picked.get(f"{t.name}{FILE_SUFFIX}", [])) for t in tasks)
-            raise JNDPatchError(f"{demos} has {have} {split} demonstrations of {task.suite} task {task.task_id} "
-                                f"({name}), fewer than --trials {trials}: pass --trials {fewest} or less")
-        out.append(with_demo_states(task, Path(demos) / name, picked[name][:trials]))
-    return out
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     from ..families.loading import load_policy
     from ..libero import load_tasks
+    from ..libero.splits import parse_init_states, with_init_states
 
     p = argparse.ArgumentParser(prog="python -m jnd_patch.training.collect", description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True, help="tiny, tiny-oft, or a hub id / local checkpoint")
     p.add_argument("--suite", required=True, help="libero_spatial, libero_object, libero_goal or libero_10")
     p.add_argument("--task-ids", type=int, nargs="+", default=None, help="task ids (default: all)")
     p.add_argument("--trials", type=int, default=1, help="initial states 0..n-1 per task")
-    p.add_argument("--init-states", choices=INIT_STATES, default="benchmark",
-                   help="benchmark: the suite's fixed initial states; train-demos / heldout-demos: those of the "
-                        "demonstrations in --demos that the policy (a policy_train checkpoint) trained on / held out")
-    p.add_argument("--demos", default=None, help="the policy's demonstration directory (with --init-states *-demos)")
+    p.add_argument("--init-states", default="benchmark", help="benchmark (the suite's fixed initial states) | "
+                   "train-demos:DIR | heldout-demos:DIR (those of the demonstrations in DIR that the policy, a "
+                   "policy_train checkpoint, trained on / held out)")
     p.add_argument("--max-steps", type=int, default=None, help="policy steps per episode (default: the suite's)")
     p.add_argument("--every", type=int, default=1, help="keep every k-th model query")
     p.add_argument("--out", required=True, help="empty directory for the shards")
@@ -108,20 +84,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
+    parse_init_states(args.init_states)  # refused before the policy loads
     if args.trials < 1:
         raise JNDPatchError("--trials must be >= 1")
     if torch.device(args.device).type == "cpu":
         torch.set_num_threads(1)  # the simulator renders on the same cores (see jnd_patch.libero.run)
     policy = load_policy(args.model, device=args.device, suite=args.suite)
     tasks = load_tasks(args.suite, args.task_ids)
-    if args.init_states != "benchmark":
-        if args.demos is None:
-            raise JNDPatchError(f"--init-states {args.init_states} reads the demonstrations' states: pass --demos DIR")
-        tasks = demo_state_tasks(tasks, args.model, args.demos, heldout=args.init_states == "heldout-demos",
-                                 trials=args.trials)
-    states = args.init_states if args.init_states == "benchmark" else f"{args.init_states} of {Path(args.demos).name}"
+    tasks = with_init_states(tasks, args.init_states, args.model, args.trials)
     summary = collect(policy, tasks, list(range(args.trials)), args.out, max_steps=args.max_steps, every=args.every,
-                      shard_size=args.shard_size, progress=not args.no_progress, init_states=states)
+                      shard_size=args.shard_size, progress=not args.no_progress, init_states=args.init_states)
     print(f"{summary['observations']} observations from {summary['episodes']} episodes "
           f"({summary['successes']} successful) in {summary['seconds']:.0f} s -> {Path(args.out)}")
     return 0
@@ -131,4 +103,4 @@ if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
 
 
-__all__ = ["collect", "demo_state_tasks", "main"]
+__all__ = ["collect", "main"]
