@@ -304,6 +304,20 @@ def test_collect_starts_from_the_policys_own_training_or_heldout_demo_states(tmp
     assert len(rows) == len(train_rows) == 12 * len(split["train"])
     np.testing.assert_allclose(np.sort(np.stack([r.proprio for r in rows]), 0), np.sort(cache.proprio[train_rows], 0),
                                rtol=1e-6)
+    # the estimator's data: that training split less one validation demo per task, held-out demos in neither
+    from jnd_patch.training import demo_shards
+
+    est = demo_shards.estimator_split(tmp_path / "policy", root, 1)
+    train_by_file = by_file(split["train"])
+    assert est["validation"] == {k: v[:1] for k, v in train_by_file.items()}
+    assert est["train"] == {k: v[1:] for k, v in train_by_file.items()}
+    with pytest.raises(jnd_patch.JNDPatchError, match="smaller --validation-per-task"):
+        demo_shards.estimator_split(tmp_path / "policy", root, 4)
+    assert demo_shards.main(["--policy", str(tmp_path / "policy"), "--demos", str(root), "--out",
+                             str(tmp_path / "est"), "--views", "1", "--every", "3"]) == 0
+    val = [r for p in sorted((tmp_path / "est" / "validation").glob("*.safetensors")) for r in read_shard(p)]
+    assert len(val) == 4 * len(est["validation"]) and val[0].frames.shape[0] == 1  # 12 frames, every 3rd
+    assert json.loads((tmp_path / "est" / "split.json").read_text())["validation"] == est["validation"]
     wrong = [LiberoTask("libero_object", 0, names[0], "x", "x.bddl", np.zeros((50, 7)))]
     with pytest.raises(jnd_patch.JNDPatchError, match="demos of another task"):
         demo_state_tasks(wrong, tmp_path / "policy", root, heldout=False, trials=1)
