@@ -4,6 +4,9 @@ Each model query of ``jnd_patch.libero.run_episode`` (the public evaluation loop
 wait steps, image preprocessing, action chunking) is written as one observation: the frames
 exactly as the model saw them, the instruction and, for policies that read it, the raw
 proprio state. Estimators are trained on the vanilla policy's own observations (no patch).
+``--init-states train-demos:DIR`` starts the episodes from the initial states of the
+demonstrations a ``policy_train`` checkpoint trained on (``jnd_patch.libero.splits``), so the
+estimator's data leaves the benchmark's fixed states and the policy's held-out demonstrations unseen.
 """
 
 from __future__ import annotations
