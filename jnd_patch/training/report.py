@@ -70,7 +70,8 @@ def run_markdown(out: str | Path) -> str:
              f"{cfg['eval_frames']} frames",
              f"- Command: `{prov.get('command', '')}`",
              f"- `{Path(out).name}.best`: step {best} (lowest held-out {SELECTION[family]})" if best else
-             f"- `{Path(out).name}.best`: none yet", ""]
+             f"- `{Path(out).name}.best`: " + ("none yet" if state == "in progress" else
+                                                 "none (trained before the trainer kept one)"), ""]
     head = ["step", "seconds", *[f"held-out {k}" for k in keys], *[f"train batch {k}" for k in keys[:1]], "best"]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for h in history:
