@@ -62,7 +62,8 @@ def policy_split(policy_dir: str | os.PathLike, demos: str | os.PathLike) -> dic
         raise DemoFileError(f"{demos} holds {len(sources)} demos in {len(names)} file(s), but {policy_dir} trained "
                             f"on {data.get('demos')} in {len(data.get('files', []))}: pass the policy's own demos")
     held = [int(e) for e in data["heldout_episodes"]]
-    return {"train": [s for e, s in enumerate(sources) if e not in set(held)], "heldout": [sources[e] for e in held]}
+    kept_out = set(held)
+    return {"train": [s for e, s in enumerate(sources) if e not in kept_out], "heldout": [sources[e] for e in held]}
 
 
 def by_file(sources: list[tuple[Path, int]]) -> dict[str, list[int]]:

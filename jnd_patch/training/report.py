@@ -66,8 +66,7 @@ def run_markdown(out: str | Path) -> str:
              f"- Model: {arch}",
              f"- Schedule: batch {cfg['batch_size']}, lr {cfg['lr']} (warmup {cfg['warmup']}, cosine), "
              f"weight decay {cfg['weight_decay']}, label sigma {cfg.get('label_sigma', 0.0)} bins, seed {cfg['seed']}; "
-             f"held-out metrics on "
-             f"{cfg['eval_frames']} frames",
+             f"held-out metrics on {cfg['eval_frames']} frames",
              f"- Command: `{prov.get('command', '')}`",
              f"- `{Path(out).name}.best`: step {best} (lowest held-out {SELECTION[family]})" if best else
              f"- `{Path(out).name}.best`: " + ("none yet" if state == "in progress" else
@@ -76,8 +75,7 @@ def run_markdown(out: str | Path) -> str:
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for h in history:
         cells = [str(h["step"]), f"{h.get('seconds', float('nan')):.0f}", *[_cell(h["heldout"], k) for k in keys],
-                 _cell(h["train_sample"], keys[0]),
-                 "yes" if h["step"] == best else ""]
+                 _cell(h["train_sample"], keys[0]), "yes" if h["step"] == best else ""]
         lines.append("| " + " | ".join(cells) + " |")
     pairs = [(b["step"] - a["step"], b["seconds"] - a["seconds"]) for a, b in zip(history, history[1:], strict=False)
              if b.get("seconds", 0.0) > a.get("seconds", 0.0)]  # seconds restart from 0 at each resume
