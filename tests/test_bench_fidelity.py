@@ -9,12 +9,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from shipped import SHIPPED
 from test_benchmarks import assert_results_page
 
 import jnd_patch
 
 ROOT = Path(__file__).resolve().parents[1]
-OFT_POLICY = ROOT / "checkpoints" / "bc-oft-object0"
+OFT_POLICY = SHIPPED["oft"]
 
 
 @pytest.fixture(scope="module")

@@ -19,6 +19,7 @@ import types
 from pathlib import Path
 
 import pytest
+from shipped import SHIPPED
 
 ROOT = Path(__file__).resolve().parents[1]
 README = ROOT / "README.md"
@@ -219,7 +220,7 @@ def test_extending_paradigm_example_runs(monkeypatch):
     monkeypatch.setitem(PARADIGMS, "stable_ranked", namespace["StableRankedReuse"])  # = adding it to _CLASSES
     with pytest.raises(jnd_patch.SettingsError, match="min_similarity is read by policy 'stable_ranked', not by"):
         jnd_patch.PatchSettings(policy="strict_guarded", min_similarity=0.9)
-    policy = jnd_patch.load_policy(str(ROOT / "checkpoints" / "bc-openvla-object0"))
+    policy = jnd_patch.load_policy(str(SHIPPED["openvla"]))
     frame = np.random.default_rng(0).integers(0, 256, (224, 224, 3), dtype=np.uint8)
     with jnd_patch.apply(policy.model, policy="stable_ranked", ratio=0.5, ranker="vla_cache",
                          min_similarity=0.95) as handle:

@@ -11,13 +11,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from shipped import SHIPPED, all_shipped
 
 from jnd_patch.errors import CheckpointError, JNDPatchError
 from jnd_patch.families.loading import load_policy
 from jnd_patch.families.policies import BCOFT, FAMILIES, load_bc_policy
 
-SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints"
-pytestmark = pytest.mark.skipif(not all((SHIPPED / f"bc-{f}-object0").is_dir() for f in ("oft", "openvla")),
+pytestmark = pytest.mark.skipif(not all_shipped(),
                                 reason="no shipped checkpoints in this checkout")
 
 
@@ -26,7 +26,7 @@ def _copy(tmp_path: Path, family: str) -> Path:
     out = tmp_path / f"bc-{family}"
     out.mkdir()
     for name in ("config.json", "model.safetensors"):
-        shutil.copyfile(SHIPPED / f"bc-{family}-object0" / name, out / name)
+        shutil.copyfile(SHIPPED[family] / name, out / name)
     return out
 
 
@@ -54,7 +54,7 @@ def openvla(tmp_path: Path) -> Path:
 @pytest.mark.parametrize("family", ["oft", "openvla"])
 def test_a_copy_loads_and_predicts_exactly_as_the_shipped_checkpoint(tmp_path: Path, family: str) -> None:
     copy = load_policy(str(_copy(tmp_path, family)))
-    shipped = load_policy(str(SHIPPED / f"bc-{family}-object0"))
+    shipped = load_policy(str(SHIPPED[family]))
     rng = np.random.default_rng(0)
     images = [rng.integers(0, 255, (224, 224, 3), dtype=np.uint8) for _ in range(shipped.views)]
     proprio = rng.normal(size=8) if shipped.uses_proprio else None
@@ -188,14 +188,14 @@ def test_a_provenance_of_another_layout_is_refused(oft: Path) -> None:
 
 # ---- one family's weights under the other's config --------------------------------------------
 def test_openvla_weights_under_an_oft_config_are_named(oft: Path) -> None:
-    shutil.copyfile(SHIPPED / "bc-openvla-object0" / "model.safetensors", oft / "model.safetensors")
+    shutil.copyfile(SHIPPED["openvla"] / "model.safetensors", oft / "model.safetensors")
     with pytest.raises(CheckpointError, match=r"names family 'oft' but .*model.safetensors holds weights of the "
                                               r"'openvla' family \(without action_head. / proprio_projector. "):
         load_bc_policy(oft)
 
 
 def test_oft_weights_under_an_openvla_config_are_named(openvla: Path) -> None:
-    shutil.copyfile(SHIPPED / "bc-oft-object0" / "model.safetensors", openvla / "model.safetensors")
+    shutil.copyfile(SHIPPED["oft"] / "model.safetensors", openvla / "model.safetensors")
     with pytest.raises(CheckpointError, match=r"names family 'openvla' but .* holds weights of the 'oft' family"):
         load_policy(str(openvla))  # through the one loader, as a user calls it
 

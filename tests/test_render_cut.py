@@ -8,19 +8,18 @@ catches (toggling the observables' ``enabled`` flag, and a blank at a query step
 
 from __future__ import annotations
 
-from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
+from shipped import SHIPPED
 
 from jnd_patch import JNDPatchError
 from jnd_patch.libero import protocol
 from jnd_patch.libero.episode import run_episode
 from jnd_patch.libero.render import RenderGate, camera_observables
 
-ROOT = Path(__file__).resolve().parents[1]
-CHECKPOINT = ROOT / "checkpoints" / "bc-oft-object0"
+CHECKPOINT = SHIPPED["oft"]
 MAX_STEPS = 40  # 5 queries of the 8-action chunks
 CAMERAS = (protocol.PRIMARY_CAMERA, protocol.WRIST_CAMERA)
 

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from shipped import SHIPPED
 
 from jnd_patch.families.loading import policy_dtype
 from jnd_patch.libero import records
@@ -23,7 +24,7 @@ from jnd_patch.libero.config import RolloutConfig, Setting
 from jnd_patch.libero.run import Rollout, run_rollouts
 
 ROOT = Path(__file__).resolve().parents[1]
-OFT = str(ROOT / "checkpoints" / "bc-oft-object0")
+OFT = str(SHIPPED["oft"])
 SAME = ("key", "success", "steps", "actions_sha256", "queries", "relative_flops", "achieved", "episode_seed")
 ARGS = dict(model=OFT, suites=["libero_object"], task_ids=[0], trials=2, max_steps=24, progress=False,
             policies=["none", "budgeted"], ratios=[0.875], rankers=["random"])

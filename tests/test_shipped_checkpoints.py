@@ -13,8 +13,6 @@ the logits of its 7 greedy tokens (the binned action itself can survive a compre
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 import torch
@@ -24,11 +22,12 @@ from jnd_patch.families.loading import load_policy
 from jnd_patch.paradigms import PARADIGMS
 
 pytest.importorskip("PIL", reason="the LIBERO preprocessing needs Pillow (pip install 'jnd-patch[libero]')")
+from shipped import SHIPPED, all_shipped
+
 from jnd_patch.libero.protocol import preprocess_image  # noqa: E402
 
-SHIPPED = Path(__file__).resolve().parents[1] / "checkpoints"
 FAMILIES = ("oft", "openvla")
-pytestmark = pytest.mark.skipif(not all((SHIPPED / f"bc-{f}-object0").is_dir() for f in FAMILIES),
+pytestmark = pytest.mark.skipif(not all_shipped(),
                                 reason="no shipped checkpoints in this checkout")
 LAYOUTS = {  # what each family's layout must be: (views, visual tokens, bidirectional, action slots, backbone)
     "oft": (2, 512, True, 56, "openvla_oft"),
@@ -39,7 +38,7 @@ LAYOUTS = {  # what each family's layout must be: (views, visual tokens, bidirec
 @pytest.fixture(scope="module", params=FAMILIES)
 def shipped(request):
     """(policy, its estimator, instruction, two steps' (images, proprio))."""
-    root = SHIPPED / f"bc-{request.param}-object0"
+    root = SHIPPED[request.param]
     policy = load_policy(str(root))
     estimator = jnd_patch.load_estimator(root / "jnd-estimator.safetensors")
     rng = np.random.default_rng(0)
