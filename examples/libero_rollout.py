@@ -15,7 +15,8 @@ FLOPs, query latency, control frequency, achieved reuse / prune ratio.
 
 Per-episode records are appended to OUT/episodes*.jsonl as episodes finish; rerunning the same
 command resumes. Each record carries a fingerprint of what else changes the numbers (estimator
-path and file hash, --option values, dtype, device type, --max-steps, --seed): a rerun with
+path and file hash, a local checkpoint's weights hash, --option values, dtype, device type,
+--max-steps, --seed): a rerun with
 other values runs its own episodes and gets its own table rows (tagged with the fingerprint
 id and listed under the table) instead of resuming old ones. A crashed episode is recorded as
 failed with its error and the run goes on; Ctrl-C records the current episode as interrupted

@@ -9,6 +9,7 @@ runs by their success rates, not episode by episode across machines.
 """
 
 import os
+import shutil
 import socket
 import subprocess
 import sys
@@ -16,6 +17,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from safetensors.torch import load_file, save_file
 from shipped import SHIPPED
 
 from jnd_patch.families.loading import policy_dtype
@@ -44,6 +46,30 @@ def test_the_record_names_the_dtype_that_runs(tmp_path):
     rollout = Rollout(RolloutConfig(model=OFT, policies=["none"], out=tmp_path))
     rollout.device = cuda  # what the record key would say on a GPU (no GPU needed to ask)
     assert rollout._fingerprint("libero_object", Setting("none", 0.0, "-"))[0]["dtype"] == "float32"
+
+
+def test_a_policy_retrained_in_place_gets_new_records(tmp_path):
+    """The same checkpoint path with other weights is other episodes: the weights' digest is in the
+    fingerprint every row shares (``base``), so vanilla and the compressed rows move together and a
+    rerun does not resume the old policy's records (drop ``weights_sha256`` from
+    ``Rollout._fingerprint`` and the keys below coincide)."""
+    ckpt = tmp_path / "policy"
+    shutil.copytree(OFT, ckpt)
+    config = RolloutConfig(model=str(ckpt), policies=["none", "budgeted"], rankers=["random"], out=tmp_path / "out")
+    vanilla, pruned = Setting("none", 0.0, "-"), Setting("budgeted", 0.875, "random")
+    before = [Rollout(config)._fingerprint("libero_object", s) for s in (vanilla, pruned)]
+    assert all(fp[2]["weights_sha256"] == records.file_digest(ckpt / "model.safetensors") for fp in before)
+    weights = load_file(ckpt / "model.safetensors")
+    name = sorted(weights)[0]
+    weights[name] = weights[name] + 1e-3  # "retrained": one tensor moved
+    save_file(weights, ckpt / "model.safetensors")
+    after = [Rollout(config)._fingerprint("libero_object", s) for s in (vanilla, pruned)]
+    for old, new in zip(before, after, strict=True):
+        assert all(records.fingerprint_id(a) != records.fingerprint_id(b) for a, b in zip(old, new, strict=True))
+        assert {k: v for k, v in old[2].items() if k != "weights_sha256"} == {
+            k: v for k, v in new[2].items() if k != "weights_sha256"}  # nothing else changed
+    tiny = Rollout(RolloutConfig(model="tiny-oft", policies=["none"], out=tmp_path / "tiny"))
+    assert "weights_sha256" not in tiny._fingerprint("libero_object", vanilla)[2]  # a name that says what runs
 
 
 def _free_port() -> int:

@@ -65,10 +65,23 @@ def missing_shards(out_dir: Path) -> list[str]:
 def file_digest(path: str | Path) -> str:
     """Short sha256 of a file's bytes (an estimator retrained in place gets a new fingerprint)."""
     try:
-        data = Path(path).expanduser().read_bytes()
+        with Path(path).expanduser().open("rb") as f:
+            return hashlib.file_digest(f, "sha256").hexdigest()[:16]
     except OSError as exc:
         raise JNDPatchError(f"cannot read {path} ({exc}); pass an existing --estimator file") from exc
-    return hashlib.sha256(data).hexdigest()[:16]
+
+
+WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")  # single file, or the shards' index
+
+
+def weights_digest(model: str) -> str | None:
+    """Short sha256 of a local checkpoint directory's weights, so that a policy retrained in place runs
+    new episodes instead of resuming the old one's; a sharded checkpoint's index file stands for its
+    shards. None for a hub id or a stand-in (``tiny``): their names already say what runs."""
+    path = Path(model).expanduser()
+    if not path.is_dir():
+        return None
+    return next((file_digest(path / name) for name in WEIGHT_FILES if (path / name).is_file()), None)
 
 
 def fingerprint_id(fingerprint: dict[str, Any]) -> str:

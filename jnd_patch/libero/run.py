@@ -38,6 +38,7 @@ from .records import (
     owns,
     read_records,
     shard_file,
+    weights_digest,
 )
 from .splits import with_init_states
 from .tables import TINY_WARNING, markdown, row_warnings, summarize, write_results
@@ -222,7 +223,8 @@ class Rollout:
     def _fingerprint(self, suite: str, s: Setting) -> tuple[dict[str, Any], dict[str, Any], dict[str, Any]]:
         """``(full, row, base)`` fingerprints of an episode's settings.
 
-        ``base``: dtype, device type, step limit, seed (what vanilla depends on); ``row``: plus
+        ``base``: dtype, device type, step limit, seed, a local checkpoint's weights digest (what
+        vanilla depends on); ``row``: plus
         the estimator template and patch options (a table row); ``full``: plus this suite's
         estimator file and its sha256 (the record key). Device type, not index: the shards of
         one run on ``cuda:0..7`` are one setting.
@@ -233,6 +235,9 @@ class Rollout:
         dtype = policy_dtype(expand(self.cfg.model, suite), self.device, self.dtype)  # what actually runs
         base = {"dtype": str(dtype).removeprefix("torch."), "device": self.device.type,
                 "max_steps": self.cfg.max_steps, "seed": self.cfg.seed}
+        weights = weights_digest(expand(self.cfg.model, suite))
+        if weights is not None:  # a local checkpoint: its weights, not only its path, name the episodes
+            base["weights_sha256"] = weights
         if self.cfg.init_states != "benchmark":  # other initial states: other episodes (benchmark keys unchanged)
             base["init_states"] = self.cfg.init_states
         row, full = dict(base), dict(base)
