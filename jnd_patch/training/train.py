@@ -294,6 +294,7 @@ def _parser() -> argparse.ArgumentParser:
     add_arguments(p.add_argument_group("architecture (new runs)"), EstimatorConfig, only=ARCHITECTURE, unset=True)
     p.add_argument("--log-file", help="append one JSON line per step")
     p.add_argument("--cpu", action="store_true", help="train on CPU even if a GPU is present")
+    p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
     p.add_argument("--no-progress", action="store_true")
     return p
 
@@ -349,6 +350,7 @@ def _architecture(values: Mapping) -> str:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    torch.set_num_threads(args.threads)
     acc = make_accelerator(cpu=args.cpu or not torch.cuda.is_available())
     source = _checkpoint(args, acc)
     previous = load_estimator(source) if source is not None else None
