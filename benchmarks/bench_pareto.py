@@ -163,7 +163,8 @@ def _run(args: argparse.Namespace) -> list[Result]:
     source: list[Result] = []
     if args.source:
         src_meta, src = load(args.source)
-        if (src_meta["policy"], src_meta["demo_ids"], src_meta["stride"]) != (args.policy, demo_ids, stride):
+        same = (src_meta["policy"], src_meta["demo_ids"], src_meta.get("sources", data.sources), src_meta["stride"])
+        if same != (args.policy, demo_ids, data.sources, stride):
             raise SystemExit(f"{args.source} was measured on other episodes or another policy: {src_meta}")
         source = [r for r in src if (r.setting, r.ranker) in set(fixed)]
     done = unique_rows(resumed, source)

@@ -121,6 +121,9 @@ def add_episode_arguments(p) -> None:
                                                   "trained on")
     p.add_argument("--demo-ids", type=int, nargs="+", help="demo_i indices of one --demos file to replay (default: "
                                                            "the policy's held-out split)")
+    p.add_argument("--validation", metavar="SPLIT_JSON", help="replay the validation demos of a "
+                   "python -m jnd_patch.training.demo_shards split (OUT/split.json) in --demos instead: where an "
+                   "estimator's settings are chosen, leaving the held-out demos to the benchmarks")
     p.add_argument("--max-queries", type=int, default=None, help="queries per episode (default: all)")
 
 
@@ -132,17 +135,40 @@ class Episodes:
     stride: int
     demo_ids: list[int]
     episodes: list[list[ObservationSample]]
+    sources: list[str] = field(default_factory=list)  # "file:demo_i" of each episode (ids repeat across files)
 
     @property
     def pairs(self) -> int:
         return sum(len(e) - 1 for e in self.episodes)
 
     def meta(self, policy: str, **extra) -> dict:
-        return {"policy": policy, "demo_ids": self.demo_ids, "stride": self.stride, "pairs": self.pairs, **extra}
+        return {"policy": policy, "demo_ids": self.demo_ids, "sources": self.sources, "stride": self.stride,
+                "pairs": self.pairs, **extra}
+
+
+def validation_sources(split_json: str | Path, demos: str | Path) -> list[tuple[Path, int]]:
+    """(file, demo index) of the ``validation`` part of a ``demo_shards`` split, files found in ``demos``."""
+    try:
+        part = json.loads(Path(split_json).read_text())["validation"]
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise SystemExit(f"--validation {split_json}: not a demo_shards split.json with a 'validation' part "
+                         f"({exc!r}); pass OUT/split.json of python -m jnd_patch.training.demo_shards") from None
+    root = Path(demos)
+    missing = sorted(name for name in part if not (root / name).is_file())
+    if not root.is_dir() or missing:
+        raise SystemExit(f"--validation {split_json}: {missing or 'its files'} not in --demos {demos}; pass the "
+                         "demonstration directory the split was made from")
+    return [(root / name, int(i)) for name, ids in sorted(part.items()) for i in ids]
 
 
 def selected_sources(args) -> tuple[list[int], list[tuple[Path, int]]]:
-    """``--demo-ids`` of one ``--demos`` file, else the policy's held-out split: (ids, (file, demo index))."""
+    """``--validation`` demos, ``--demo-ids`` of one ``--demos`` file, else the policy's held-out split:
+    (ids, (file, demo index))."""
+    if getattr(args, "validation", None):
+        if args.demo_ids:
+            raise SystemExit("--validation and --demo-ids both pick the demos: pass one of them")
+        sources = validation_sources(args.validation, args.demos)
+        return [i for _, i in sources], sources
     if args.demo_ids:
         if Path(args.demos).is_dir():
             raise SystemExit("--demo-ids picks demo_i of one file: pass --demos FILE, or leave --demo-ids out")
@@ -158,9 +184,10 @@ def load_episodes(args) -> Episodes:
     stride = load_policy(args.policy).chunk
     demo_ids, sources = selected_sources(args)
     eps = query_episodes(sources, target.views, stride, args.max_queries)
-    print(f"{args.policy}: {len(eps)} held-out demos {demo_ids}, query stride {stride}, "
+    part = "validation" if getattr(args, "validation", None) else "held-out"
+    print(f"{args.policy}: {len(eps)} {part} demos {demo_ids}, query stride {stride}, "
           f"{sum(len(e) - 1 for e in eps)} scored pairs")
-    return Episodes(target, stride, demo_ids, eps)
+    return Episodes(target, stride, demo_ids, eps, [f"{Path(p).name}:{i}" for p, i in sources])
 
 
 # ---- responses ----------------------------------------------------------------------------------

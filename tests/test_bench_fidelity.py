@@ -222,11 +222,9 @@ def test_bench_policy_markdown_page(bench, tmp_path):
     assert "| heldout |" in text and "| random stand-in |" in text and "Vision dependence on 3" in text
 
 
-def test_heldout_sources_map_a_suite_policys_episode_ids_back_to_files(bench, tmp_path):
-    """A policy trained on a directory of task files names its held-out demos by cache episode id; the
-    benchmarks read them back from the right file and ``demo_i``, a torn demo (skipped by the cache, so
-    the ids no longer equal the demo indices) included. Planted bug: map id -> ``demo_{id}`` of the first
-    file, and the proprio / instruction checks fail."""
+def _suite_policy(tmp_path, heldout: float = 0.5):
+    """Two task files of 4 fake demos (demo_1 of the first torn), their BC cache and a 1-step OFT policy
+    trained on it with ``heldout`` of the demos held out: (demo directory, cache, policy directory)."""
     pytest.importorskip("h5py")
     from types import SimpleNamespace
 
@@ -248,9 +246,22 @@ def test_heldout_sources_map_a_suite_policys_episode_ids_back_to_files(bench, tm
         f["data/demo_1"].attrs["complete"] = False
     cache = policy_data.build_cache(root, tmp_path / "cache", views=2, progress=False)
     assert cache.num_episodes == 7
-    cfg = BCConfig(family="oft", steps=1, batch_size=2, warmup=1, heldout=0.5, eval_every=1, eval_frames=4,
+    cfg = BCConfig(family="oft", steps=1, batch_size=2, warmup=1, heldout=heldout, eval_every=1, eval_frames=4,
                    save_every=1, hidden=32, layers=2, channels=8, vision_dim=16)
     train(cache, cfg, tmp_path / "policy", progress=False, command="test")
+    return root, cache, tmp_path / "policy"
+
+
+def test_heldout_sources_map_a_suite_policys_episode_ids_back_to_files(bench, tmp_path):
+    """A policy trained on a directory of task files names its held-out demos by cache episode id; the
+    benchmarks read them back from the right file and ``demo_i``, a torn demo (skipped by the cache, so
+    the ids no longer equal the demo indices) included. Planted bug: map id -> ``demo_{id}`` of the first
+    file, and the proprio / instruction checks fail."""
+    from test_policies import _fake_result
+
+    from jnd_patch.libero import demos
+
+    root, cache, _ = _suite_policy(tmp_path)
     fid = bench["fidelity"]
     held = fid.heldout_demos(tmp_path / "policy")
     sources = fid.heldout_sources(tmp_path / "policy", root)
@@ -261,9 +272,37 @@ def test_heldout_sources_map_a_suite_policys_episode_ids_back_to_files(bench, tm
         rows = cache.episode_rows(np.array([e]))
         assert ep[0].instruction == cache.instructions[e] and len(ep) == len(rows)
         np.testing.assert_allclose(np.stack([s.proprio for s in ep]), cache.proprio[rows], rtol=1e-6)
+    from types import SimpleNamespace
+    task = SimpleNamespace(name="pick_up_the_milk", suite="libero_object", task_id=1,
+                           instruction="pick up the milk", bddl_file="pick_up_the_milk.bddl")
     demos.write_demo(demos.demo_file(root, "pick_up_the_milk"), task, _fake_result(9))
     with pytest.raises(SystemExit, match="pass the policy's own demos"):
         fid.heldout_sources(tmp_path / "policy", root)
+
+
+def test_validation_sources_are_the_demo_shards_validation_part(bench, tmp_path):
+    """``--validation OUT/split.json`` replays the demos ``demo_shards`` set apart to choose the estimator:
+    the first training demo of each file, none of the held-out ones, read from the right files; a split
+    without its files in ``--demos`` or a second way of picking the demos is refused."""
+    from types import SimpleNamespace
+
+    from jnd_patch.training.demo_shards import estimator_split
+
+    root, _, policy = _suite_policy(tmp_path, heldout=0.3)
+    fid = bench["fidelity"]
+    split = estimator_split(policy, root, validation_per_task=1)
+    (tmp_path / "split.json").write_text(json.dumps(split))
+    sources = fid.validation_sources(tmp_path / "split.json", root)
+    assert sources == [(root / name, ids[0]) for name, ids in sorted(split["validation"].items())]
+    assert len(sources) == 2 and not set(sources) & set(fid.heldout_sources(policy, root))
+    args = SimpleNamespace(validation=str(tmp_path / "split.json"), demo_ids=None, demos=str(root), policy=policy)
+    assert fid.selected_sources(args)[1] == sources
+    with pytest.raises(SystemExit, match="pass one of them"):
+        fid.selected_sources(SimpleNamespace(**{**vars(args), "demo_ids": [0]}))
+    with pytest.raises(SystemExit, match="not in --demos"):
+        fid.validation_sources(tmp_path / "split.json", tmp_path)
+    with pytest.raises(SystemExit, match="not a demo_shards split.json"):
+        fid.validation_sources(tmp_path / "nothing.json", root)
 
 
 def test_bench_query_times_every_row_on_the_same_queries(bench, demo_file, tmp_path, capsys):
