@@ -321,3 +321,24 @@ def test_collect_starts_from_the_policys_own_training_or_heldout_demo_states(tmp
     wrong = [LiberoTask("libero_object", 0, names[0], "x", "x.bddl", np.zeros((50, 7)))]
     with pytest.raises(jnd_patch.JNDPatchError, match="demos of another task"):
         demo_state_tasks(wrong, tmp_path / "policy", root, heldout=False, trials=1)
+
+
+def test_logits_to_keep_gives_the_last_rows_of_the_full_logits_and_a_usable_cache() -> None:
+    """The OpenVLA stand-in's ``logits_to_keep=k`` (the greedy decode's prefill and the estimator's
+    objective use it: the LM head is most of a small model's cost) returns exactly the last ``k`` rows of
+    the full logits, and its cache decodes the next token as the full forward's does."""
+    from jnd_patch.families.architectures import SmallOpenVLA
+    from jnd_patch.hooks import compat
+    from jnd_patch.testing import prompt_ids
+
+    model = SmallOpenVLA(seed=0)
+    ids, pixels = prompt_ids(12), random_pixel_values(0)
+    with torch.no_grad():
+        full = model(ids, attention_mask=torch.ones_like(ids), pixel_values=pixels)
+        kept = model(ids, attention_mask=torch.ones_like(ids), pixel_values=pixels, logits_to_keep=7)
+        assert kept.logits.shape[1] == 7
+        torch.testing.assert_close(kept.logits, full.logits[:, -7:], rtol=0, atol=1e-6)
+        nxt = full.logits[:, -1].argmax(-1, keepdim=True)
+        steps = [model(nxt, pixel_values=pixels, past_key_values=compat.output_cache(out)).logits
+                 for out in (full, kept)]
+    torch.testing.assert_close(steps[0], steps[1], rtol=0, atol=0)

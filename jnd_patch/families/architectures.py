@@ -122,22 +122,30 @@ class SmallOpenVLA(nn.Module):
         return torch.cat([text[:, :1], patches, text[:, 1:]], dim=1)
 
     def forward(self, input_ids: torch.Tensor, attention_mask: torch.Tensor | None = None,
-                pixel_values: torch.Tensor | None = None, past_key_values=None, use_cache: bool = True):
+                pixel_values: torch.Tensor | None = None, past_key_values=None, use_cache: bool = True,
+                logits_to_keep: int = 0):
+        """``logits_to_keep=k``: the logits of the last ``k`` positions only (0: all). The action reads
+        at most 7, and on a 64-wide model the LM head over 32,064 rows costs more than the decoder."""
         lm = self.language_model
         if past_key_values is not None:  # cached decode step, as in Prismatic
-            return lm(input_ids=input_ids, use_cache=use_cache, **{compat.CACHE_KWARG: past_key_values})
-        embeds = self.embed(input_ids, pixel_values)
-        mask = None
-        if attention_mask is not None:
-            mask = torch.ones(embeds.shape[:2], dtype=attention_mask.dtype, device=embeds.device)
-        return lm(inputs_embeds=embeds, attention_mask=mask, use_cache=use_cache)
+            inputs = {"input_ids": input_ids, compat.CACHE_KWARG: past_key_values}
+        else:
+            embeds = self.embed(input_ids, pixel_values)
+            mask = None
+            if attention_mask is not None:
+                mask = torch.ones(embeds.shape[:2], dtype=attention_mask.dtype, device=embeds.device)
+            inputs = {"inputs_embeds": embeds, "attention_mask": mask}
+        if not logits_to_keep:
+            return lm(**inputs, use_cache=use_cache)
+        out = lm.model(**inputs, use_cache=use_cache)
+        return compat.causal_lm_output(lm.lm_head(out.last_hidden_state[:, -logits_to_keep:]), compat.output_cache(out))
 
     @torch.no_grad()
     def predict_action_tokens(self, input_ids: torch.Tensor, pixel_values: torch.Tensor,
                               attention_mask: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Greedy decode of the 7 action tokens; returns (tokens (7,), logits (7, vocab))."""
         input_ids = with_empty_token(input_ids)
-        out = self(input_ids, attention_mask=torch.ones_like(input_ids), pixel_values=pixel_values)
+        out = self(input_ids, attention_mask=torch.ones_like(input_ids), pixel_values=pixel_values, logits_to_keep=1)
         tokens, logits = [], []
         for i in range(ACTION_DIM):
             step_logits = out.logits[:, -1]

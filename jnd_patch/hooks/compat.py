@@ -44,6 +44,7 @@ __all__ = [
     "layer_output",
     "rotary_cos_sin",
     "output_cache",
+    "causal_lm_output",
     "CACHE_KWARG",
     "ATTENTION_CACHE_KWARG",
     "attention_output",
@@ -138,6 +139,13 @@ def rotary_cos_sin(decoder: nn.Module, like: torch.Tensor, position_ids: torch.T
 def output_cache(output: Any) -> Any:
     """The cache returned by a causal-LM forward."""
     return getattr(output, "cache", None) if CACHE_KWARG == "cache" else output.past_key_values
+
+
+def causal_lm_output(logits: torch.Tensor, cache: Any) -> Any:
+    """A causal-LM forward's output from its logits and cache (the cache field is ``cache`` from 5.24 on)."""
+    from transformers.modeling_outputs import CausalLMOutputWithPast
+
+    return CausalLMOutputWithPast(logits=logits, **{"cache" if CACHE_KWARG == "cache" else "past_key_values": cache})
 
 
 def full_attention_mask(embeds: torch.Tensor) -> torch.Tensor:

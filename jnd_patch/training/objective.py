@@ -27,6 +27,7 @@ dims 0-2, rotation = 3-5, gripper = 6), averaged over the chunk steps.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -209,13 +210,15 @@ class ActionResponse:
         self.features: torch.Tensor | None = None
         self.clean: torch.Tensor | None = None
         self._teacher_ids: torch.Tensor | None = None
+        self._keeps_logits = "logits_to_keep" in inspect.signature(vla.forward).parameters
 
     def _run(self) -> torch.Tensor:
         x = self.inputs
         if self.continuous:
             return self.vla.action_chunk(x.input_ids, x.pixel_values, x.proprio)
         ids = self._teacher_ids
-        return self.vla(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=x.pixel_values
+        keep = {"logits_to_keep": ACTION_DIM} if self._keeps_logits else {}  # the stand-ins skip the other rows
+        return self.vla(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=x.pixel_values, **keep
                         ).logits[:, -ACTION_DIM:]
 
     @torch.no_grad()
