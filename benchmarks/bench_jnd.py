@@ -116,7 +116,7 @@ def _run(args: argparse.Namespace) -> list[Result]:
     rows = sorted((r for r in done if r.setting in settings and r.ranker in order),
                   key=lambda r: (settings.index(r.setting), order[r.ranker]))
     metrics = [m for m in METRICS if m in rows[0].metrics]
-    print(f"deviation from the unpatched policy on held-out pairs (mean ± sd over pairs; "
+    print(f"deviation from the unpatched policy on {data.part} pairs (mean ± sd over pairs; "
           f"compressed = achieved ratio):\n\n{fidelity_table(rows, metrics)}\n")
     jnd_rows = [k for k in estimators if k != UNTRAINED]
     comparisons = []

@@ -136,6 +136,7 @@ class Episodes:
     demo_ids: list[int]
     episodes: list[list[ObservationSample]]
     sources: list[str] = field(default_factory=list)  # "file:demo_i" of each episode (ids repeat across files)
+    part: str = "held-out"  # which demos: held-out (the policy's split), validation, selected (--demo-ids)
 
     @property
     def pairs(self) -> int:
@@ -184,10 +185,10 @@ def load_episodes(args) -> Episodes:
     stride = load_policy(args.policy).chunk
     demo_ids, sources = selected_sources(args)
     eps = query_episodes(sources, target.views, stride, args.max_queries)
-    part = "validation" if getattr(args, "validation", None) else "held-out"
+    part = "validation" if getattr(args, "validation", None) else "selected" if args.demo_ids else "held-out"
     print(f"{args.policy}: {len(eps)} {part} demos {demo_ids}, query stride {stride}, "
           f"{sum(len(e) - 1 for e in eps)} scored pairs")
-    return Episodes(target, stride, demo_ids, eps, [f"{Path(p).name}:{i}" for p, i in sources])
+    return Episodes(target, stride, demo_ids, eps, [f"{Path(p).name}:{i}" for p, i in sources], part)
 
 
 # ---- responses ----------------------------------------------------------------------------------
