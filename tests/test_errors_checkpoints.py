@@ -187,15 +187,25 @@ def test_a_provenance_of_another_layout_is_refused(oft: Path) -> None:
 
 
 # ---- one family's weights under the other's config --------------------------------------------
+SIZE = ("hidden", "layers", "heads", "kv_heads", "intermediate", "channels", "vision_dim")
+
+
+def _weights_of(dst: Path, family: str) -> None:
+    """``family``'s shipped weights into ``dst``, its config given their sizes: only the family differs."""
+    shutil.copyfile(SHIPPED[family] / "model.safetensors", dst / "model.safetensors")
+    sizes = json.loads((SHIPPED[family] / "config.json").read_text())
+    _edit(dst, **{k: sizes[k] for k in SIZE})
+
+
 def test_openvla_weights_under_an_oft_config_are_named(oft: Path) -> None:
-    shutil.copyfile(SHIPPED["openvla"] / "model.safetensors", oft / "model.safetensors")
+    _weights_of(oft, "openvla")
     with pytest.raises(CheckpointError, match=r"names family 'oft' but .*model.safetensors holds weights of the "
                                               r"'openvla' family \(without action_head. / proprio_projector. "):
         load_bc_policy(oft)
 
 
 def test_oft_weights_under_an_openvla_config_are_named(openvla: Path) -> None:
-    shutil.copyfile(SHIPPED["oft"] / "model.safetensors", openvla / "model.safetensors")
+    _weights_of(openvla, "oft")
     with pytest.raises(CheckpointError, match=r"names family 'openvla' but .* holds weights of the 'oft' family"):
         load_policy(str(openvla))  # through the one loader, as a user calls it
 
