@@ -68,7 +68,8 @@ def file_digest(path: str | Path) -> str:
         with Path(path).expanduser().open("rb") as f:
             return hashlib.file_digest(f, "sha256").hexdigest()[:16]
     except OSError as exc:
-        raise JNDPatchError(f"cannot read {path} ({exc}); pass an existing --estimator file") from exc
+        raise JNDPatchError(f"cannot read {path} ({exc}); pass an existing --estimator file or --model "
+                            "checkpoint") from exc
 
 
 WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")  # single file, or the shards' index

@@ -224,10 +224,9 @@ class Rollout:
         """``(full, row, base)`` fingerprints of an episode's settings.
 
         ``base``: dtype, device type, step limit, seed, a local checkpoint's weights digest (what
-        vanilla depends on); ``row``: plus
-        the estimator template and patch options (a table row); ``full``: plus this suite's
-        estimator file and its sha256 (the record key). Device type, not index: the shards of
-        one run on ``cuda:0..7`` are one setting.
+        vanilla depends on); ``row``: plus the estimator template and patch options (a table row);
+        ``full``: plus this suite's estimator file and its sha256 (the record key). Device type,
+        not index: the shards of one run on ``cuda:0..7`` are one setting.
         """
         cache = self._fingerprints.get((suite, s.policy == VANILLA))
         if cache is not None:
