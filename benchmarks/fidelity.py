@@ -165,7 +165,7 @@ def validation_sources(split_json: str | Path, demos: str | Path) -> list[tuple[
 def selected_sources(args) -> tuple[list[int], list[tuple[Path, int]]]:
     """``--validation`` demos, ``--demo-ids`` of one ``--demos`` file, else the policy's held-out split:
     (ids, (file, demo index))."""
-    if getattr(args, "validation", None):
+    if args.validation:
         if args.demo_ids:
             raise SystemExit("--validation and --demo-ids both pick the demos: pass one of them")
         sources = validation_sources(args.validation, args.demos)
@@ -185,7 +185,7 @@ def load_episodes(args) -> Episodes:
     stride = load_policy(args.policy).chunk
     demo_ids, sources = selected_sources(args)
     eps = query_episodes(sources, target.views, stride, args.max_queries)
-    part = "validation" if getattr(args, "validation", None) else "selected" if args.demo_ids else "held-out"
+    part = "validation" if args.validation else "selected" if args.demo_ids else "held-out"
     print(f"{args.policy}: {len(eps)} {part} demos {demo_ids}, query stride {stride}, "
           f"{sum(len(e) - 1 for e in eps)} scored pairs")
     return Episodes(target, stride, demo_ids, eps, [f"{Path(p).name}:{i}" for p, i in sources], part)

@@ -16,13 +16,12 @@ FLOPs, query latency, control frequency, achieved reuse / prune ratio.
 Per-episode records are appended to OUT/episodes*.jsonl as episodes finish; rerunning the same
 command resumes. Each record carries a fingerprint of what else changes the numbers (estimator
 path and file hash, a local checkpoint's weights hash, --option values, dtype, device type,
---max-steps, --seed): a rerun with
-other values runs its own episodes and gets its own table rows (tagged with the fingerprint
-id and listed under the table) instead of resuming old ones. A crashed episode is recorded as
-failed with its error and the run goes on; Ctrl-C records the current episode as interrupted
-(left out of the numbers, counted in the table, rerun on resume), a second Ctrl-C within 3 s
-stops. Every episode is seeded from (--seed, suite, task, trial), so shards and resumed runs
-draw what one unsharded run draws.
+--max-steps, --seed): a rerun with other values runs its own episodes and gets its own table
+rows (tagged with the fingerprint id and listed under the table) instead of resuming old ones.
+A crashed episode is recorded as failed with its error and the run goes on; Ctrl-C records
+the current episode as interrupted (left out of the numbers, counted in the table, rerun on
+resume), a second Ctrl-C within 3 s stops. Every episode is seeded from (--seed, suite, task,
+trial), so shards and resumed runs draw what one unsharded run draws.
 
 --markdown PATH also writes the tables as a results page (``jnd_patch.pages.write_page``: the
 command, commit and machine on top), e.g. docs/results/libero-oft-object0.md.
