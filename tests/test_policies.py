@@ -342,3 +342,95 @@ def test_logits_to_keep_gives_the_last_rows_of_the_full_logits_and_a_usable_cach
         steps = [model(nxt, pixel_values=pixels, past_key_values=compat.output_cache(out)).logits
                  for out in (full, kept)]
     torch.testing.assert_close(steps[0], steps[1], rtol=0, atol=0)
+
+
+# ---- DAgger: extra (takeover) demonstrations and fine-tuning ------------------------------
+def test_extra_demos_are_training_data_and_keep_the_main_split(demo_dir: Path, tmp_path: Path) -> None:
+    """``--extra-demos``: the held-out split is drawn from the main demonstrations alone (the same
+    as a run without extras), every extra episode is training data, and the stacked frames are
+    each cache's own rows; ``--init`` starts from a checkpoint's weights and statistics."""
+    from jnd_patch.libero.splits import policy_split
+    from jnd_patch.training.policy_train import Batches, main
+
+    extra_dir = tmp_path / "extra"
+    extra_dir.mkdir()
+    for i in range(2):
+        demos.write_demo(demos.demo_file(extra_dir, TASK.name), TASK, _fake_result(i, steps=10, seed=50))
+    main_cache = bc_data.build_cache(demo_dir, tmp_path / "c1", views=2, progress=False)
+    extra_cache = bc_data.build_cache(extra_dir, tmp_path / "c2", views=2, progress=False)
+    both = bc_data.with_extra(main_cache, extra_cache)
+    assert both.frames.shape == (68, 2, 224, 224, 3) and both.num_episodes == 6
+    rows = np.array([47, 48, 3, 67])
+    np.testing.assert_array_equal(both.frames[rows], np.concatenate(
+        [main_cache.frames[[47]], extra_cache.frames[[0]], main_cache.frames[[3]], extra_cache.frames[[19]]]))
+    np.testing.assert_array_equal(both.chunk(np.array([47]), 3)[0], both.actions[[47, 47, 47]])  # no bleed across
+    small = ["--family", "oft", "--batch-size", "2", "--warmup", "1", "--heldout", "0.25", "--eval-every", "1",
+             "--eval-frames", "4", "--save-every", "1", "--hidden", "32", "--layers", "2", "--channels", "8",
+             "--vision-dim", "16", "--no-progress"]
+    base, tuned = tmp_path / "base", tmp_path / "tuned"
+    assert main(["--demos", str(demo_dir), "--out", str(base), "--steps", "2", *small]) == 0
+    assert main(["--demos", str(demo_dir), "--extra-demos", str(extra_dir), "--out", str(tuned), "--steps", "1",
+                 "--lr", "0", "--init", str(base), "--no-progress"]) == 0  # size flags: the checkpoint's
+    b, t = (json.loads((p / "config.json").read_text()) for p in (base, tuned))
+    assert t["provenance"]["data"]["heldout_episodes"] == b["provenance"]["data"]["heldout_episodes"]
+    assert {4, 5} <= set(t["provenance"]["data"]["train_episodes"])
+    assert t["provenance"]["data"]["extra"]["demos"] == 2 and t["provenance"]["config"]["init"] == str(base)
+    assert t["action_stats"] == b["action_stats"] and t["layers"] == 2  # the checkpoint's units and size
+    for name, value in BCOFT.from_pretrained(base).state_dict().items():  # lr 0: still the initial weights
+        torch.testing.assert_close(BCOFT.from_pretrained(tuned).state_dict()[name], value, rtol=0, atol=0)
+    assert len(policy_split(tuned, demo_dir)["heldout"]) == 1  # the main demos still name its split
+    train_rows = both.episode_rows(np.array(t["provenance"]["data"]["train_episodes"]))
+    drawn = Batches(both, train_rows, "oft", BCOFT.from_pretrained(tuned), 0)
+    assert {int(e) for _ in range(20) for e in both.episode[drawn.draw(2)[0]]} >= {4, 5}
+    with pytest.raises(jnd_patch.JNDPatchError, match="leave the size flags out"):
+        main(["--demos", str(demo_dir), "--out", str(tmp_path / "bad"), "--steps", "1", "--init", str(base),
+              "--layers", "3", "--no-progress"])
+    with pytest.raises(jnd_patch.JNDPatchError, match="no config.json"):
+        main(["--demos", str(demo_dir), "--out", str(tmp_path / "bad"), "--init", str(tmp_path / "none")])
+
+
+def test_expert_takes_over_from_a_policys_state_and_finishes(tmp_path: Path) -> None:
+    """DAgger's relabelling in the real simulator: the expert reads its phase from the state alone.
+    Holding the object (the expert's own carry, handed to a fresh expert) resumes at ``lift``; a
+    random policy's state after one chunk resumes at ``approach``; both finish the task, and the
+    recorded takeover demonstration starts at the state the policy reached."""
+    pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'jnd-patch[libero]')")
+    from dataclasses import replace
+
+    from jnd_patch.libero import load_tasks, protocol
+    from jnd_patch.libero.expert import PickPlaceExpert, holding, measure
+    from jnd_patch.training.takeover import collect_takeovers, takeover_step
+
+    (task,) = load_tasks("libero_object", [0])
+    task = replace(task, resolution=64)
+    try:
+        env = task.env()
+        obs = task.reset(0)
+        for _ in range(protocol.WAIT_STEPS):
+            obs, _, _, _ = env.step(list(protocol.DUMMY_ACTION))
+        first = PickPlaceExpert.for_env(env)
+        rest = measure(env.sim, first.target).z_min
+        for _ in range(task.max_steps):
+            obs, _, _, _ = env.step(first.act(env).tolist())
+            if first.phase == "carry":
+                break
+        assert first.phase == "carry" and holding(env, first.target)
+        fresh = PickPlaceExpert.for_env(env)
+        fresh.take_over(env, rest)
+        assert fresh.phase == "lift"
+        rows, done = demos.run_expert(env, obs, fresh, np.random.default_rng(0), noise=0.0, max_steps=200,
+                                      frames=False)
+        assert done and rows["dones"][-1] == 1
+        policy = load_policy("tiny-oft")
+        s = collect_takeovers(policy, [task], 1, 1, tmp_path, max_takeover=8)
+        assert takeover_step(0, 0, 0, 8, 8) == 8 and s["recorded"] == 1 and s["phases"] == {"approach": 1}, s
+        again = collect_takeovers(policy, [task], 1, 1, tmp_path, max_takeover=8)
+        assert again["skipped"] == 1 and again["episodes"] == 0  # a rerun adds only what is missing
+    finally:
+        task.close()
+    (path,) = tmp_path.glob("*_demo.hdf5")
+    with h5py.File(path) as f:
+        g = f["data/demo_0"]
+        assert g.attrs["takeover_step"] == 8 and g["dones"][-1] == 1
+        np.testing.assert_array_equal(g["states"][0], g.attrs["init_state"])  # it starts where the policy left
+        assert g["obs/agentview_rgb"].shape[1:] == (64, 64, 3)

@@ -86,6 +86,36 @@ def _obs_row(obs: dict) -> dict[str, np.ndarray]:
             "joint_states": np.asarray(obs["robot0_joint_pos"], dtype=np.float64)}
 
 
+def run_expert(env, obs: dict, expert, rng: np.random.Generator, *, noise: float, max_steps: int,
+               frames: bool) -> tuple[dict[str, np.ndarray | None], bool]:
+    """Let ``expert`` act from the environment's current state (``obs`` its observation) until success
+    or ``max_steps``; executed arm actions get ``noise`` (DART), the clean action is recorded.
+
+    Returns ``(rows, success)``; ``rows`` holds what :func:`write_demo` stores (but ``init_state``).
+    """
+    rows: dict[str, list] = {k: [] for k in ("actions", "states", "rewards", "dones", *hdf5.VIEW_KEYS, "ee_pos",
+                                             "ee_ori", hdf5.EE_STATES, "gripper_states", "joint_states")}
+    done = False
+    for _ in range(max_steps):
+        action = expert.act(env)
+        executed = action.copy()
+        if noise > 0:
+            executed[:6] = np.clip(action[:6] + rng.normal(0.0, noise, 6), -1.0, 1.0)
+        rows["states"].append(np.asarray(env.sim.get_state().flatten()))
+        for k, v in _obs_row(obs).items():
+            rows[k].append(v)
+        if frames:
+            for key, camera in zip(hdf5.VIEW_KEYS, (protocol.PRIMARY_CAMERA, protocol.WRIST_CAMERA), strict=True):
+                rows[key].append(np.asarray(obs[camera], dtype=np.uint8))
+        rows["actions"].append(action)
+        obs, reward, done, _ = env.step(executed.tolist())
+        rows["rewards"].append(float(reward))
+        rows["dones"].append(int(done))
+        if done:
+            break
+    return {k: np.stack(v) if v else None for k, v in rows.items()}, bool(done)
+
+
 def record_demo(spec: DemoSpec) -> dict:
     """Run the expert until it succeeds (up to ``MAX_ATTEMPTS`` fresh initial states).
 
@@ -105,29 +135,9 @@ def record_demo(spec: DemoSpec) -> dict:
         for _ in range(protocol.WAIT_STEPS):
             obs, _, _, _ = env.step(list(protocol.DUMMY_ACTION))
         expert = PickPlaceExpert.for_env(env)
-        rng = np.random.default_rng(seed)
-        rows: dict[str, list] = {k: [] for k in ("actions", "states", "rewards", "dones", *hdf5.VIEW_KEYS, "ee_pos",
-                                                 "ee_ori", hdf5.EE_STATES, "gripper_states", "joint_states")}
-        done = False
-        for _ in range(spec.max_steps):
-            action = expert.act(env)
-            executed = action.copy()
-            if spec.noise > 0:
-                executed[:6] = np.clip(action[:6] + rng.normal(0.0, spec.noise, 6), -1.0, 1.0)
-            rows["states"].append(np.asarray(env.sim.get_state().flatten()))
-            for k, v in _obs_row(obs).items():
-                rows[k].append(v)
-            if spec.frames:
-                for key, camera in zip(hdf5.VIEW_KEYS, (protocol.PRIMARY_CAMERA, protocol.WRIST_CAMERA), strict=True):
-                    rows[key].append(np.asarray(obs[camera], dtype=np.uint8))
-            rows["actions"].append(action)
-            obs, reward, done, _ = env.step(executed.tolist())
-            rows["rewards"].append(float(reward))
-            rows["dones"].append(int(done))
-            if done:
-                break
+        data, done = run_expert(env, obs, expert, np.random.default_rng(seed), noise=spec.noise,
+                                max_steps=spec.max_steps, frames=spec.frames)
         if done:
-            data = {k: np.stack(v) if v else None for k, v in rows.items()}
             data["init_state"] = init_state
             meta = {"seed": seed, "attempt": attempt, "regrasps": expert.regrasps, "noise": spec.noise}
             return {"spec": spec, "success": True, "attempts": attempt + 1, "seconds": time.perf_counter() - t0,
@@ -288,4 +298,5 @@ if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
 
 
-__all__ = ["DemoSpec", "collect_demos", "existing_demos", "main", "record_demo", "write_demo"]
+__all__ = ["DemoSpec", "collect_demos", "demo_file", "existing_demos", "main", "record_demo", "run_expert",
+           "write_demo"]

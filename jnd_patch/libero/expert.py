@@ -110,6 +110,13 @@ def measure(sim, name: str) -> Geometry:
                     z_max=float(hi[2]))
 
 
+def holding(env, name: str) -> bool:
+    """Whether both gripper fingers touch object ``name`` (robosuite's grasp check; ``env`` may be
+    LIBERO's wrapper, whose ``env`` is the robosuite environment)."""
+    inner = getattr(env, "env", env)
+    return bool(inner._check_grasp(gripper=inner.robots[0].gripper, object_geoms=inner.objects_dict[name]))
+
+
 @dataclass
 class PickPlaceExpert:
     """The state machine; ``act(env)`` returns the clean 7-d action for the current state.
@@ -139,6 +146,25 @@ class PickPlaceExpert:
     def reset(self) -> None:
         self.phase, self.regrasps, self.t, self._phase_t = "approach", 0, 0, 0
         self._geo = self._box = None
+
+    def take_over(self, env, rest_z: float) -> None:
+        """Continue from a state another controller (a policy) reached: the relabelling of DAgger.
+
+        The phase is read from the state alone: holding the target (both fingers touch it)
+        resumes at ``lift``, with the hand-to-bottom offset measured now and ``rest_z`` (the
+        target's bottom before anything moved it) as the drop reference; anything else starts
+        at ``approach``, which opens the gripper on the way up (a missed grasp is a regrasp).
+        """
+        self.reset()
+        sim = env.sim
+        self.t = MEASURE_STEPS  # the objects settled long ago: measure once, not for 15 steps
+        self._geo, self._box = measure(sim, self.target), measure(sim, self.container)
+        self._rot = grasp_rotation(self._geo.narrow_axis)
+        if holding(env, self.target):
+            here = sim.data.get_site_xpos(GRIP_SITE)
+            self._grasp_obj_z = float(rest_z)
+            self._grasp_z = float(rest_z + here[2] - self._geo.z_min)
+            self._goto("lift")
 
     # ---- helpers -----------------------------------------------------------------------------
     def _goto(self, phase: str) -> None:
@@ -234,4 +260,4 @@ class PickPlaceExpert:
         return self._servo(sim, here + np.array([0.0, 0.0, 0.02]), self._rot, -1.0)
 
 
-__all__ = ["DOWN", "Geometry", "PickPlaceExpert", "axis_angle_error", "grasp_rotation", "measure"]
+__all__ = ["DOWN", "Geometry", "PickPlaceExpert", "axis_angle_error", "grasp_rotation", "holding", "measure"]

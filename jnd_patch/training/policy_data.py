@@ -34,7 +34,7 @@ class DemoCache:
     """The cache's arrays; ``frames`` is a read-only memory map."""
 
     root: Path
-    frames: np.ndarray  # (N, views, 224, 224, 3) uint8, uncropped
+    frames: np.ndarray | StackedFrames  # (N, views, 224, 224, 3) uint8, uncropped
     actions: np.ndarray  # (N, 7) float32, gripper 0 = close .. 1 = open
     proprio: np.ndarray  # (N, 8) float32: eef pos, axis-angle, gripper qpos
     episode: np.ndarray  # (N,) int64
@@ -130,6 +130,46 @@ def load_cache(root: str | os.PathLike) -> DemoCache:
                      instructions=list(meta["instructions"]), meta=meta)
 
 
+class StackedFrames:
+    """Row-indexed frames of several caches, one after another, without copying their memory maps."""
+
+    def __init__(self, parts: list[np.ndarray]) -> None:
+        self.parts = parts
+        self.starts = np.cumsum([0] + [len(p) for p in parts])
+        self.shape = (int(self.starts[-1]), *parts[0].shape[1:])
+
+    def __len__(self) -> int:
+        return self.shape[0]
+
+    def __getitem__(self, rows) -> np.ndarray:
+        rows = np.atleast_1d(np.asarray(rows))
+        part = np.searchsorted(self.starts, rows, side="right") - 1
+        out = np.empty((len(rows), *self.shape[1:]), dtype=self.parts[0].dtype)
+        for k in np.unique(part):
+            at = part == k
+            out[at] = self.parts[k][rows[at] - self.starts[k]]
+        return out
+
+
+def with_extra(main: DemoCache, extra: DemoCache) -> DemoCache:
+    """``main`` followed by ``extra`` (e.g. expert-takeover demonstrations): one cache for training.
+
+    ``meta["main_episodes"]`` counts ``main``'s episodes, the only ones the held-out split draws
+    from, so the split (and the held-out demonstrations) stay those of ``main`` alone.
+    """
+    if extra.frames.shape[1:] != main.frames.shape[1:]:
+        raise JNDPatchError(f"extra demonstrations cached as {extra.frames.shape[1:]} frames, the main ones as "
+                            f"{main.frames.shape[1:]}: build both caches with the same views")
+    meta = {**main.meta, "demos": main.meta["demos"] + extra.meta["demos"], "main_episodes": main.num_episodes,
+            "extra_files": extra.meta["files"], "extra_demos": extra.num_episodes}
+    return DemoCache(root=main.root, frames=StackedFrames([main.frames, extra.frames]),
+                     actions=np.concatenate([main.actions, extra.actions]),
+                     proprio=np.concatenate([main.proprio, extra.proprio]),
+                     episode=np.concatenate([main.episode, extra.episode + main.num_episodes]),
+                     step=np.concatenate([main.step, extra.step]),
+                     instructions=main.instructions + extra.instructions, meta=meta, report=main.report)
+
+
 def split_episodes(n: int, heldout: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(train, held-out) episode ids: a seeded random ``heldout`` fraction (at least one) is held out."""
     if not 0 < heldout < 1 or n < 2:
@@ -177,5 +217,5 @@ def frames_tensor(frames_u8: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.ascontiguousarray(frames_u8)).permute(0, 1, 4, 2, 3).float() / 255.0
 
 
-__all__ = ["DemoCache", "build_cache", "center_cropped", "colour_jitter", "frames_tensor",
-           "load_cache", "random_crop", "split_episodes", "to_pixel_values"]
+__all__ = ["DemoCache", "StackedFrames", "build_cache", "center_cropped", "colour_jitter", "frames_tensor",
+           "load_cache", "random_crop", "split_episodes", "to_pixel_values", "with_extra"]

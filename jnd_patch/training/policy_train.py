@@ -46,6 +46,7 @@ from .policy_data import (
     random_crop,
     split_episodes,
     to_pixel_values,
+    with_extra,
 )
 from .runtime import (
     TrainingState,
@@ -95,6 +96,7 @@ class BCConfig:
     intermediate: int = 256
     channels: int = 32
     vision_dim: int = 128
+    init: str = ""  # a policy_train checkpoint to start from (fine-tuning: its weights, size and statistics)
 
 
 def action_stats(actions: np.ndarray) -> dict:
@@ -263,6 +265,28 @@ def _save(model, out: Path, family: str, opt: torch.optim.Optimizer | None = Non
     stage.rmdir()
 
 
+def _init_config(path: str) -> dict:
+    config = Path(path) / "config.json"
+    if not config.exists():
+        raise JNDPatchError(f"--init {path}: no config.json there; pass a policy_train checkpoint directory")
+    return json.loads(config.read_text())
+
+
+def _initial(cls, cfg: BCConfig):
+    """The ``--init`` checkpoint's model, with its normalisation statistics (the policy it fine-tunes acts
+    in the same units); refused if its family or size differ from the run's. Its history is not
+    carried over: the run's provenance names it (``config.init``)."""
+    saved = _init_config(cfg.init)
+    size = {k: saved.get(k) for k in ARCHITECTURE}
+    want = {k: getattr(cfg, k) for k in ARCHITECTURE}
+    if saved.get(POLICY_TAG) != cfg.family or size != want:
+        raise JNDPatchError(f"--init {cfg.init}: a {saved.get(POLICY_TAG)} policy of {size}, but this run trains a "
+                            f"{cfg.family} one of {want}; leave the size flags out to take the checkpoint's")
+    model = cls.from_pretrained(cfg.init)
+    model.provenance = {}
+    return model
+
+
 def _identity(cache: DemoCache, cfg: BCConfig, processes: int) -> dict[str, str]:
     """What a resumed run must share with its checkpoint, each aspect worded for the refusal."""
     sha = digest(json.dumps(cache.meta["demos"]), np.ascontiguousarray(cache.actions).tobytes(),
@@ -304,7 +328,9 @@ def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bo
     if acc.is_main_process:
         recover_saves(out)
     acc.wait_for_everyone()
-    train_eps, held_eps = split_episodes(cache.num_episodes, cfg.heldout, cfg.seed)
+    main_eps = cache.meta.get("main_episodes", cache.num_episodes)  # extra demos: always training data
+    train_eps, held_eps = split_episodes(main_eps, cfg.heldout, cfg.seed)
+    train_eps = np.concatenate([train_eps, np.arange(main_eps, cache.num_episodes)])
     train_rows, held_rows = cache.episode_rows(train_eps), cache.episode_rows(held_eps)
     stats = {"action_stats": action_stats(cache.actions[train_rows])}
     if cfg.family == "oft":
@@ -316,6 +342,8 @@ def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bo
         check_resume(json.loads((last / "config.json").read_text())["provenance"].get("identity", {}), identity, last)
         model = cls.from_pretrained(last)
         start = int(model.provenance.get("step", 0))
+    elif cfg.init:
+        model = _initial(cls, cfg)
     else:
         model = cls(**{k: getattr(cfg, k) for k in ARCHITECTURE}, **stats)
     model.train()
@@ -384,9 +412,11 @@ def _provenance(cache: DemoCache, cfg: BCConfig, train_eps, held_eps, step: int,
                 identity: dict[str, str]) -> dict:
     return {"trainer": "jnd_patch.training.policy_train", "family": cfg.family, "step": step, "config": asdict(cfg),
             "identity": identity,
-            "data": {"files": cache.meta["files"], "demos": cache.num_episodes, "frames": int(len(cache.episode)),
-                     "train_episodes": [int(e) for e in train_eps], "heldout_episodes": [int(e) for e in held_eps],
-                     "instructions": sorted(set(cache.instructions))},
+            "data": {"files": cache.meta["files"], "demos": cache.meta.get("main_episodes", cache.num_episodes),
+                     "frames": int(len(cache.episode)), "train_episodes": [int(e) for e in train_eps],
+                     "heldout_episodes": [int(e) for e in held_eps], "instructions": sorted(set(cache.instructions)),
+                     **({"extra": {"files": cache.meta["extra_files"], "demos": cache.meta["extra_demos"]}}
+                        if "extra_files" in cache.meta else {})},
             "history": history, "command": command, "torch": torch.__version__}
 
 
@@ -395,6 +425,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--demos", required=True, help="a directory of LIBERO *_demo.hdf5 files (or one file)")
     p.add_argument("--out", required=True, help="checkpoint directory to write")
     p.add_argument("--cache", default=None, help="preprocessed-frame cache (default: DEMOS/.bc-cache)")
+    p.add_argument("--extra-demos", default=None, help="more demonstrations, always training data, never held out "
+                   "(e.g. python -m jnd_patch.training.takeover's); cached in EXTRA/.bc-cache")
     p.add_argument("--resume", action="store_true", help="continue from OUT.last (a new run if there is none)")
     p.add_argument("--threads", type=int, default=1, help="torch threads (1 is fastest on a shared CPU)")
     p.add_argument("--no-progress", action="store_true")
@@ -410,12 +442,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     saved = last_checkpoint(args.out) / "config.json"
     if args.resume and saved.exists():
         values.update({k: v for k, v in json.loads(saved.read_text())["provenance"]["config"].items() if k in values})
+    if args.init and not (args.resume and saved.exists()):  # fine-tuning: the checkpoint's family and size
+        init = _init_config(args.init)
+        values.update({k: init[k] for k in ARCHITECTURE if k in init}, family=init.get(POLICY_TAG, values["family"]))
     values.update({k: getattr(args, k) for k in values if getattr(args, k) is not None})
     cfg = BCConfig(**values)
     demos = Path(args.demos)
     cache_dir = args.cache or (demos if demos.is_dir() else demos.parent) / ".bc-cache"
     with acc.main_process_first():  # one process builds the cache, the others then read it
         cache = build_cache(args.demos, cache_dir, views=2, progress=not args.no_progress and acc.is_main_process)
+        if args.extra_demos:
+            extra = Path(args.extra_demos)
+            cache = with_extra(cache, build_cache(extra, (extra if extra.is_dir() else extra.parent) / ".bc-cache",
+                                                  views=2, progress=not args.no_progress and acc.is_main_process))
     final = train(cache, cfg, args.out, resume=args.resume, progress=not args.no_progress,
                   command=" ".join([PROG, *sys.argv[1:]] if argv is None else argv), accelerator=acc)
     acc.print(json.dumps(final))
