@@ -9,8 +9,8 @@ paired comparison of ``jnd`` against the best proxy of each setting on the same 
 95 % interval of the mean gain, wins / losses, two-sided sign test). Results are written to
 ``--out`` after every row, and a rerun with the same ``--out`` skips the rows already there.
 
-    python benchmarks/bench_jnd.py --policy checkpoints/bc-oft-object0 \
-        --estimator checkpoints/bc-oft-object0/jnd-estimator.safetensors \
+    python benchmarks/bench_jnd.py --policy checkpoints/bc-oft-object \
+        --estimator checkpoints/bc-oft-object/jnd-estimator.safetensors \
         --demos data/demos/pick_up_the_alphabet_soup_and_place_it_in_the_basket_demo.hdf5 --out out/jnd-oft.json \
         --markdown docs/results/jnd-oft.md
 """
@@ -18,6 +18,7 @@ paired comparison of ``jnd`` against the best proxy of each setting on the same 
 from __future__ import annotations
 
 import argparse
+import statistics
 import time
 from pathlib import Path
 
@@ -65,6 +66,21 @@ def default_settings(views: int) -> list[Setting]:
     return base
 
 
+def margin_choice(rows: list[Result], target: float) -> str:
+    """The margin rule, per cap: the smallest ``jnd_threshold`` margin whose mean relative FLOPs is at
+    most ``target``, i.e. the least reuse that meets the FLOPs goal (the trained estimator's rows)."""
+    lines = [f"margin rule: the smallest margin with mean relative FLOPs <= {target:g}\n"]
+    caps = sorted({r.setting.ratio for r in rows if r.setting.policy == "jnd_threshold"})
+    for cap in caps:
+        here = sorted((dict(r.setting.options)["margin"], statistics.mean(r.flops)) for r in rows
+                      if r.setting.policy == "jnd_threshold" and r.setting.ratio == cap and r.ranker == "jnd")
+        ok = [m for m, f in here if f <= target]
+        tried = ", ".join(f"{m:g}: {f:.3f}" for m, f in here)
+        lines.append(f"- cap {cap:g}: " + (f"margin {min(ok):g}" if ok else "no margin meets it")
+                     + f" (margin: mean relative FLOPs; {tried})")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> list[Result]:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     add_episode_arguments(p)
@@ -72,6 +88,8 @@ def main(argv: list[str] | None = None) -> list[Result]:
     p.add_argument("--settings", nargs="+", help="policy:ratio[:compress_views=0] (default: the issue's grid)")
     p.add_argument("--rankers", nargs="+", default=["jnd", UNTRAINED, *PROXIES])
     p.add_argument("--out", required=True, help="results JSON (resumed when it exists)")
+    p.add_argument("--flops-target", type=float, help="name the smallest jnd_threshold margin (per cap) whose mean "
+                   "relative FLOPs is at most this: the margin rule for the closed-loop grid")
     add_markdown_argument(p)
     args = p.parse_args(argv)
     torch.set_num_threads(1)
@@ -140,6 +158,8 @@ def _run(args: argparse.Namespace) -> list[Result]:
             lines.append(f"| {label} | " + " | ".join(f"{v:.4f}" for v in vals) + f" | {sum(vals) / len(vals):.4f} |")
         print(f"sweep: mean {METRICS[metric][0]} per setting ({'higher' if METRICS[metric][1] else 'lower'} "
               f"is better)\n\n" + "\n".join(lines) + "\n")
+    if args.flops_target is not None:
+        print(margin_choice(rows, args.flops_target))
     if comparisons:
         print("paired: jnd against the best proxy ranker of each setting and metric (gain > 0 favours jnd):\n")
         print(paired_table(comparisons))

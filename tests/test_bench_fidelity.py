@@ -29,6 +29,21 @@ def bench():
 
 
 # ---- statistics -----------------------------------------------------------------------------
+def test_margin_rule_names_the_smallest_margin_that_meets_the_flops_target(bench):
+    f = bench["fidelity"]
+
+    def row(cap, margin, flops, ranker="jnd"):
+        return f.Result(f.Setting("jnd_threshold", cap, (("margin", margin),)), ranker, flops=flops)
+
+    rows = [row(0.6, 0.5, [0.70, 0.60]), row(0.6, 2.0, [0.50, 0.56]), row(0.6, 1.0, [0.56, 0.52]),
+            row(0.6, 0.25, [0.1, 0.1], ranker="constant tolerance"), row(0.8, 1.0, [0.9, 0.9]),
+            f.Result(f.Setting("strict_guarded", 0.6), "jnd", flops=[0.1])]
+    text = bench["bench_jnd"].margin_choice(rows, 0.55)
+    assert "- cap 0.6: margin 1 (" in text  # 1.0 (0.54) and 2.0 (0.53) meet 0.55; 0.5 (0.65) does not
+    assert "- cap 0.8: no margin meets it" in text
+    assert "0.25" not in text  # the constant-tolerance control is not the estimator's rule
+
+
 def test_sign_test_exact_values(bench):
     sign_test = bench["fidelity"].sign_test
     assert sign_test(np.ones(10)) == pytest.approx(2 / 2**10)
