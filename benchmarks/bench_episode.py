@@ -152,7 +152,7 @@ def table(runs: list[dict[str, Any]], create_s: float) -> tuple[str, bool]:
 
 def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--policy", default=str(REPO / "checkpoints" / "bc-oft-object0"), help="checkpoint to roll out")
+    p.add_argument("--policy", default=str(REPO / "checkpoints" / "bc-oft-object"), help="checkpoint to roll out")
     p.add_argument("--suite", default="libero_object")
     p.add_argument("--task-id", type=int, default=0)
     p.add_argument("--trials", type=int, nargs="+", default=[0, 1], help="benchmark initial states")

@@ -14,8 +14,8 @@ least as many mean FLOPs (so the baseline never has less compute) and the paired
 same pairs. The plot puts mean relative FLOPs on the x-axis and each metric on
 the y-axis, one line per ranker, the threshold points joined by margin (each labelled with it).
 
-    python benchmarks/bench_pareto.py --policy checkpoints/bc-oft-object0 \
-        --estimator checkpoints/bc-oft-object0/jnd-estimator.safetensors \
+    python benchmarks/bench_pareto.py --policy checkpoints/bc-oft-object \
+        --estimator checkpoints/bc-oft-object/jnd-estimator.safetensors \
         --demos data/demos/pick_up_the_alphabet_soup_and_place_it_in_the_basket_demo.hdf5 \
         --from out/jnd-oft.json --out out/pareto-oft.json --plot docs/pareto-oft.png \
         --markdown docs/results/pareto-oft.md

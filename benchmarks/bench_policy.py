@@ -10,7 +10,7 @@ random stand-in of the same layout:
   is swapped: OpenVLA layout: KL over the 256 action bins at the same 7 positions (teacher
   forced on the unperturbed greedy tokens); OFT layout: L1 between normalised chunks.
 
-    python benchmarks/bench_policy.py --policy checkpoints/bc-oft-object0 --demos DEMO_DIR --frames 64 \
+    python benchmarks/bench_policy.py --policy checkpoints/bc-oft-object --demos DEMO_DIR --frames 64 \
         --markdown docs/results/policy-oft.md
 
 Prints markdown tables; ``--json`` writes the numbers too.

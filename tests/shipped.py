@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
-SHIPPED = {"oft": CHECKPOINTS / "bc-oft-object0", "openvla": CHECKPOINTS / "bc-openvla-object"}
+SHIPPED = {"oft": CHECKPOINTS / "bc-oft-object", "openvla": CHECKPOINTS / "bc-openvla-object"}
 ESTIMATOR = "jnd-estimator.safetensors"  # each checkpoint's estimator, beside its weights
 
 

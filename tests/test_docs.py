@@ -159,7 +159,7 @@ def test_readme_is_short_and_opens_with_its_two_commands():
     commands = lines[3:end]
     assert len(commands) == 2, commands
     assert commands[0].startswith("python3 -m venv .venv && ") and "examples/libero_rollout.py" in commands[0]
-    assert "--model checkpoints/bc-oft-object0" in commands[0] and "--out out/main" in commands[0]
+    assert f"--model checkpoints/{SHIPPED['oft'].name} " in commands[0] and "--out out/main" in commands[0]
     assert commands[1] == "bash scripts/test.sh"
     assert "jnd-patch-train" not in text
 

@@ -84,6 +84,18 @@ def test_a_pickle_named_model_safetensors_is_refused(oft: Path, zipped: bool) ->
         load_bc_policy(oft)
 
 
+def test_a_safetensors_header_length_ending_in_0x80_is_not_taken_for_a_pickle(tmp_path: Path) -> None:
+    """The shipped OFT weights' header is 0x3080 bytes long: its first byte is pickle's PROTO opcode.
+    Planted bug, reproducible: test the first byte alone (the old check) and ``keep=4`` above fails."""
+    from jnd_patch.families.policies import _pickled
+
+    assert not _pickled((0x0280).to_bytes(8, "little") + b"{")  # PROTO and protocol 2, then a JSON header
+    assert not _pickled(b"\x800\x00\x00")  # the shipped file cut to 4 bytes
+    for zipped in (True, False):
+        torch.save({"w": torch.zeros(2)}, tmp_path / "p.pt", _use_new_zipfile_serialization=zipped)
+        assert _pickled((tmp_path / "p.pt").read_bytes()[:9])
+
+
 @pytest.mark.parametrize("keep", [4, 100, 0.5, -1])
 def test_a_truncated_weights_file_is_named(oft: Path, keep: float) -> None:
     data = (oft / "model.safetensors").read_bytes()
@@ -125,7 +137,7 @@ def test_a_huge_config_fails_fast_and_allocates_nothing(oft: Path, monkeypatch: 
 
 @pytest.mark.parametrize("changes, message", [
     ({"hidden": 128}, r"config.json field 'hidden' is 128 but .*model.safetensors was saved with 64; set it back"),
-    ({"layers": 3}, r"config.json field 'layers' is 3 but .*model.safetensors was saved with 4"),
+    ({"layers": 3}, r"config.json field 'layers' is 3 but .*model.safetensors was saved with 8"),
     ({"intermediate": 512}, r"field 'intermediate' is 512 but .* saved with 256"),
     ({"channels": 16}, r"field 'channels' is 16 but .* saved with 32"),
     ({"vision_dim": 64}, r"field 'vision_dim' is 64 but .* saved with 128"),

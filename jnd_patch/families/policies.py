@@ -278,12 +278,21 @@ def _weight_shapes(root: Path) -> dict[str, tuple[int, ...]]:
             return {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
     except SafetensorError as exc:
         with open(file, "rb") as fh:
-            head = fh.read(4)
-        if head == b"PK\x03\x04" or head[:1] == b"\x80":
+            head = fh.read(9)
+        if _pickled(head):
             raise CheckpointError(f"{file} is a pickle (torch.save), not safetensors: jnd-patch loads no pickle; "
                                   "convert a file you trust with safetensors.torch.save_file(torch.load(F, "
                                   f"weights_only=True), '{file}')") from exc
         raise CheckpointError(f"{file} is truncated or no safetensors file ({exc}); {_RETRAIN}") from exc
+
+
+def _pickled(head: bytes) -> bool:
+    """Whether a file's first bytes are torch.save's: a zip archive, or a legacy pickle (PROTO opcode
+    0x80 and a protocol 2-5). A safetensors file opens with its header's 8-byte little-endian length,
+    whose low byte may be 0x80 too, then ``{``: that one is truncated or damaged, not a pickle."""
+    if head[:4] == b"PK\x03\x04":
+        return True
+    return head[:1] == b"\x80" and len(head) > 1 and 2 <= head[1] <= 5 and head[8:9] != b"{"
 
 
 def _check_weights(root: Path, family: str, fields: dict[str, int], shapes: dict[str, tuple[int, ...]]) -> None:
