@@ -230,3 +230,11 @@ def test_extending_paradigm_example_runs(monkeypatch):
             policy.predict([frame], "pick up the alphabet soup and place it in the basket")
             reused.append(max(handle.last_step.reused.values()))
     assert reused[0] == 0 and reused[1] == reused[2] == 128  # a first step in full, then the budget
+
+
+def test_every_module_is_in_the_package_map():
+    """CONTRIBUTING.md's package map names every module of the package (a new one is added to it)."""
+    text = (ROOT / "CONTRIBUTING.md").read_text()
+    modules = sorted(p.relative_to(ROOT).as_posix() for p in (ROOT / "jnd_patch").rglob("*.py"))
+    missing = [m for m in modules if f"`{m}`" not in text]
+    assert not missing, f"add these to CONTRIBUTING.md's package map: {missing}"
