@@ -19,7 +19,8 @@ EPISODES = [("libero_spatial", t, k) for t in range(5) for k in range(2)]  # 10 
 
 def rec(policy: str, ratio: float, ranker: str, ep: tuple[str, int, int], success: bool, *, model: str = "m",
         row_id: str | None = None, base_id: str = "B", error: str | None = None, interrupted: bool = False,
-        time_ns: int = 1, key_tag: str = "", latency: float = 10.0, rel: float = 0.5, ach: float = 0.875) -> dict:
+        time_ns: int = 1, key_tag: str = "", latency: float = 10.0, rel: float = 0.5, ach: float = 0.875,
+        wall: float = 12.0) -> dict:
     """A synthetic episode record with every field the paired page and ``tables.summarize`` read."""
     row_id = row_id or (base_id if policy == "none" else "R")
     suite, task, trial = ep
@@ -29,7 +30,7 @@ def rec(policy: str, ratio: float, ranker: str, ep: tuple[str, int, int], succes
         "row_id": row_id, "base_id": base_id, "setting": {"seed": 7, "options": {}}, "suite": suite, "task_id": task,
         "trial": trial, "success": success, "error": error, "interrupted": interrupted, "chunk": 1,
         "latency_ms": [latency, latency + 2.0], "flops": [1e12, 1e12], "relative_flops": [rel, rel],
-        "achieved": [ach, ach], "timing": "wall", "device": "cpu", "max_steps": None,
+        "achieved": [ach, ach], "timing": "wall", "device": "cpu", "max_steps": None, "wall_s": wall + task,
     }
 
 
@@ -223,15 +224,16 @@ def test_page_rows_cells_and_order():
     lo, hi = paired.newcombe_interval(a, b, c, d)
     w = tables.wilson_interval(9, 10)
     assert j[1] == "9/10 (90.0%)" and j[2] == f"{w[0]:.1f}-{w[1]:.1f}"
-    assert j[3:7] == ["50.0", "87.5", "11.0", "0"]
-    assert j[7:11] == ["2 / 1", "1", f"+10.0 [{100 * lo:+.1f}, {100 * hi:+.1f}]", "10"]  # p = 2 * 4/8 -> 1
+    wall = sum(12.0 + task for _, task, _ in EPISODES) / len(EPISODES)  # seconds per episode, mean
+    assert j[3:8] == ["50.0", "87.5", "11.0", f"{wall:.1f}", "0"]
+    assert j[8:12] == ["2 / 1", "1", f"+10.0 [{100 * lo:+.1f}, {100 * hi:+.1f}]", "10"]  # p = 2 * 4/8 -> 1
     lo, hi = paired.newcombe_interval(7, 2, 0, 1)  # jnd vs vla_cache
-    assert j[11:] == ["budgeted_0.875_vla_cache", "2 / 0", "0.5", f"+20.0 [{100 * lo:+.1f}, {100 * hi:+.1f}]", "10"]
-    assert cells(text, "vanilla")[7:] == ["--"] * 9
-    assert cells(text, "budgeted_0.875_random")[11:] == ["--"] * 5  # proxies are not compared with a proxy
+    assert j[12:] == ["budgeted_0.875_vla_cache", "2 / 0", "0.5", f"+20.0 [{100 * lo:+.1f}, {100 * hi:+.1f}]", "10"]
+    assert cells(text, "vanilla")[8:] == ["--"] * 9
+    assert cells(text, "budgeted_0.875_random")[12:] == ["--"] * 5  # proxies are not compared with a proxy
     # the row with an episode missing: named, counted, and paired on the 9 left
     short = cells(text, "budgeted_0.5_jnd")
-    assert short[10] == "9" and short[11] == "--"
+    assert short[11] == "9" and short[12] == "--"
     assert any("1 episode(s) of vanilla missing from budgeted_0.5_jnd" in w and "libero_spatial/4/1" in w
                for w in warns)
     assert "- warning: budgeted_0.5_jnd vs vanilla: 1 episode(s)" in text

@@ -392,8 +392,8 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
     out: list[str] = ["**Warnings:**", "", *[f"- warning: {w}" for w in warnings], ""] if warnings else []
     all_warnings: list[str] = list(warnings)
     head = ["Row", "Success", "95% CI (Wilson, %)", "Rel. FLOPs (%)", "Achieved ratio (%)", "Latency (ms)",
-            "Errors", "vs vanilla: b / c", "p (McNemar)", "Δ (pp) [95% CI, Newcombe]", "Paired", "Best proxy",
-            "vs proxy: b / c", "p (McNemar)", "Δ (pp) [95% CI, Newcombe]", "Paired"]
+            "Wall (s / episode)", "Errors", "vs vanilla: b / c", "p (McNemar)", "Δ (pp) [95% CI, Newcombe]", "Paired",
+            "Best proxy", "vs proxy: b / c", "p (McNemar)", "Δ (pp) [95% CI, Newcombe]", "Paired"]
     for model in sorted({k.model for k in rows}):
         mrows = {k: e for k, e in rows.items() if k.model == model}
         lines, warns, paired_n = [], [], []
@@ -419,8 +419,9 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
             cells = [name, f"{e.successes}/{e.n} ({_num(100 * e.rate, '.1f')}%)",
                      "--" if math.isnan(lo) else f"{lo:.1f}-{hi:.1f}",
                      _num(100 * _per_query(e, "relative_flops"), ".1f"), _num(100 * _per_query(e, "achieved"), ".1f"),
-                     _num(_per_query(e, "latency_ms"), ".1f"), str(sum(r.get("error") is not None
-                                                                       for r in e.records.values())),
+                     _num(_per_query(e, "latency_ms"), ".1f"),
+                     _num(_mean(r.get("wall_s") for r in e.records.values()), ".1f"),
+                     str(sum(r.get("error") is not None for r in e.records.values())),
                      *_comparison_cells(vs_vanilla), names[proxy] if proxy else "--", *_comparison_cells(vs_proxy)]
             lines.append("| " + " | ".join(cells) + " |")
         out += [f"## {model}", ""]
