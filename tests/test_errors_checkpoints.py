@@ -186,15 +186,18 @@ def test_malformed_statistics_are_named(oft: Path, stats, message: str) -> None:
 
 
 def test_a_provenance_of_another_layout_is_refused(oft: Path) -> None:
+    """Each place the provenance names the family is checked, the older key ``layout`` too."""
     cfg = _edit(oft, **{"jnd_patch.policy": "openvla"})
-    with pytest.raises(CheckpointError, match=r"provenance.layout is 'oft' but jnd_patch.policy is 'openvla'"):
+    with pytest.raises(CheckpointError, match=r"provenance.family is 'oft' but jnd_patch.policy is 'openvla'"):
         load_bc_policy(oft)
-    cfg["provenance"]["layout"] = "openvla"
+    cfg["provenance"]["family"] = "openvla"
     _edit(oft, provenance=cfg["provenance"])
-    with pytest.raises(CheckpointError, match=r"provenance.config.layout is 'oft' but jnd_patch.policy is 'openvla'"):
+    with pytest.raises(CheckpointError, match=r"provenance.config.family is 'oft' but jnd_patch.policy is 'openvla'"):
         load_bc_policy(oft)
-    _edit(oft, provenance=["oft"])
-    with pytest.raises(CheckpointError, match=r"field 'provenance' must be a JSON object, got list"):
+    cfg["provenance"]["config"]["family"] = "openvla"
+    cfg["provenance"]["layout"] = "oft"  # a checkpoint written before the rename
+    _edit(oft, provenance=cfg["provenance"])
+    with pytest.raises(CheckpointError, match=r"provenance.layout is 'oft' but jnd_patch.policy is 'openvla'"):
         load_bc_policy(oft)
 
 
