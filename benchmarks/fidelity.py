@@ -68,6 +68,7 @@ class Result:
     flops: list[float] = field(default_factory=list)
     achieved: list[float] = field(default_factory=list)
     seeds: int = 1
+    primary_kept: list[float] = field(default_factory=list)  # two views: share of the kept tokens in view 0
 
     def mean(self, key: str) -> float:
         return statistics.mean(self.metrics[key])
@@ -78,7 +79,8 @@ class Result:
     def to_dict(self) -> dict:
         return {"setting": self.setting.label, "policy": self.setting.policy, "ratio": self.setting.ratio,
                 "options": dict(self.setting.options), "ranker": self.ranker, "seeds": self.seeds,
-                "metrics": self.metrics, "flops": self.flops, "achieved": self.achieved}
+                "metrics": self.metrics, "flops": self.flops, "achieved": self.achieved,
+                "primary_kept": self.primary_kept}
 
 
 # ---- data ---------------------------------------------------------------------------------------
@@ -237,6 +239,16 @@ def constant_estimator(config) -> jnd_patch.JNDEstimator:
     return est.eval()
 
 
+def primary_kept(report: jnd_patch.StepReport, views: int) -> float:
+    """Of the visual tokens a step kept whole (not pruned, or not reused at the deepest layer), the
+    share in the first view (agentview): a ranking can spend a joint budget on one view alone."""
+    per_view = report.num_visual // views
+    compressed = report.selected if report.selected is not None else torch.empty(0, dtype=torch.long)
+    kept = report.num_visual - compressed.numel()
+    kept_primary = per_view - int((compressed < per_view).sum())
+    return kept_primary / kept if kept else float("nan")
+
+
 def run(target, episodes, vanilla, setting: Setting, ranker: str, estimator, seeds: Sequence[int] = (0,),
         progress=None) -> Result:
     """Replay the episodes under one setting; metrics per scored pair (mean over ``seeds``)."""
@@ -252,6 +264,8 @@ def run(target, episodes, vanilla, setting: Setting, ranker: str, estimator, see
                 if seed == seeds[0]:
                     res.flops.append(rep.relative_flops)
                     res.achieved.append(rep.achieved_ratio)
+                    if target.views > 1:
+                        res.primary_kept.append(primary_kept(rep, target.views))
                 if progress is not None:
                     progress.update(1)
         per_seed.append(m)
@@ -308,11 +322,15 @@ def best_proxy(results: Sequence[Result], metric: str, exclude: Sequence[str]) -
 
 # ---- tables -------------------------------------------------------------------------------------
 def fidelity_table(results: Sequence[Result], metrics: Sequence[str]) -> str:
-    head = ("| setting | ranker | pairs | compressed | rel. FLOPs | "
+    views = any(r.primary_kept for r in results)  # two-view policies: where the kept tokens lie
+    head = ("| setting | ranker | pairs | compressed | rel. FLOPs | " + ("kept in view 0 | " if views else "")
             + " | ".join(METRICS[m][0] for m in metrics) + " |")
-    lines = [head, "|" + "---|" * (5 + len(metrics))]
+    lines = [head, "|" + "---|" * (5 + views + len(metrics))]
     for r in results:
         vals = " | ".join(f"{r.mean(m):.4f} ± {r.sd(m):.4f}" for m in metrics)
+        if views:
+            shares = [v for v in r.primary_kept if not math.isnan(v)]
+            vals = (f"{statistics.mean(shares):.3f}" if shares else "--") + " | " + vals
         comp = (f"{statistics.mean(r.achieved):.3f} ± {statistics.pstdev(r.achieved):.3f}"
                 if r.setting.policy == "jnd_threshold" else f"{statistics.mean(r.achieved):.3f}")
         seeds = f" ({r.seeds} seeds)" if r.seeds > 1 else ""
@@ -341,5 +359,6 @@ def load(path: str | Path) -> tuple[dict, list[Result]]:
     for r in data["results"]:
         setting = Setting(r["policy"], r["ratio"], tuple(sorted((k, tuple(v) if isinstance(v, list) else v)
                                                                 for k, v in r["options"].items())))
-        out.append(Result(setting, r["ranker"], r["metrics"], r["flops"], r["achieved"], r["seeds"]))
+        out.append(Result(setting, r["ranker"], r["metrics"], r["flops"], r["achieved"], r["seeds"],
+                          r.get("primary_kept", [])))
     return data["meta"], out

@@ -29,6 +29,14 @@ def bench():
 
 
 # ---- statistics -----------------------------------------------------------------------------
+def test_primary_kept_is_the_first_views_share_of_the_kept_tokens(bench):
+    report = jnd_patch.StepReport(step=1, policy="budgeted", ranker="jnd", num_visual=8)
+    report.selected = torch.tensor([0, 1, 2, 5])  # 1 of view 0's 4 kept, 3 of view 1's
+    assert bench["fidelity"].primary_kept(report, 2) == pytest.approx(1 / 4)
+    report.selected = None  # nothing compressed (a first step): half in each view
+    assert bench["fidelity"].primary_kept(report, 2) == pytest.approx(0.5)
+
+
 def test_margin_rule_names_the_smallest_margin_that_meets_the_flops_target(bench):
     f = bench["fidelity"]
 
