@@ -109,6 +109,25 @@ def prune_order(
     return reuse_order(scores, candidates, budget, "strict_guarded", blocked)
 
 
+def per_view_prune_order(
+    scores: torch.Tensor, candidates: torch.Tensor, budget: int, blocked: torch.Tensor, views: list[torch.Tensor]
+) -> tuple[torch.Tensor, int]:
+    """``prune_order`` within each view: ``budget`` split as evenly as the views allow (the first
+    views take the remainder), each view's share pruned from its own positions only, so every view
+    keeps its share of the tokens; ``views`` holds each compressed view's visual indices."""
+    k = len(views)
+    shares = [budget // k + (i < budget % k) for i in range(k)]
+    parts, n_safe = [], 0
+    for own, share in zip(views, shares, strict=True):
+        outside = torch.ones(scores.numel(), dtype=torch.bool, device=scores.device)
+        outside[own] = False
+        fenced = torch.unique(torch.cat([blocked, torch.nonzero(outside).flatten()]))
+        pruned, safe = prune_order(scores, candidates, share, fenced)
+        parts.append(pruned)
+        n_safe += safe
+    return torch.cat(parts), n_safe
+
+
 def layer_budgets(ratio: float, num_visual: int, weights: list[float]) -> list[int]:
     """Per controlled layer reuse counts: ``round(ratio * N * w)``, non-decreasing, deepest = ratio * N.
 

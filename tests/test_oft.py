@@ -214,6 +214,18 @@ def test_a_two_view_estimator_is_cut_to_the_compressed_views(oft, est2, ids, fra
     assert torch.equal(got["cut"], got["alone"])
 
 
+def test_per_view_budget_prunes_each_view_its_share(oft, est2, ids, frames, proprio):
+    """``per_view_budget=True``: exactly the budget, half from each camera (a joint ranking need not)."""
+    with jnd_patch.apply(oft, est2, policy="budgeted", ratio=0.875, per_view_budget=True,
+                         prune_first_step=True) as handle:
+        run(oft, ids, frames[0], proprio)
+        run(oft, ids, frames[1], proprio)
+        pruned = handle.last_step.selected
+    assert pruned.numel() == round(0.875 * N_VIS) == handle.last_step.pruned
+    assert int((pruned < 256).sum()) == int((pruned >= 256).sum()) == 224
+    assert pruned.unique().numel() == pruned.numel()
+
+
 def test_remove_gives_the_original_back(oft, est2, ids, frames, proprio, vanilla):
     handle = jnd_patch.apply(oft, est2, ratio=0.8)
     run(oft, ids, frames[0], proprio)

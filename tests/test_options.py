@@ -16,7 +16,7 @@ from jnd_patch.settings import COMMON, PatchSettings
 SAMPLES = {  # per option: a valid value other than its default
     "scale_layers": False, "layers": (2, 6), "attn_layer": 14, "schedule": "uniform", "growth": 0.5, "tau": 0.99,
     "k_stable": 100, "k_protect": 100, "guard_fraction": 0.2, "margin": 0.5, "prune_layer": 4,
-    "prune_first_step": True, "pruner_window": 2, "pruner_decay": 0.5,
+    "prune_first_step": True, "per_view_budget": True, "pruner_window": 2, "pruner_decay": 0.5,
 }
 
 

@@ -123,6 +123,23 @@ def test_prune_order_is_eq_12():
         sel.prune_order(scores, candidates, 8, blocked)
 
 
+def test_per_view_prune_order_splits_the_budget_between_the_views():
+    """Two views of 4: the scores favour view 1, so one joint ranking prunes all of it and keeps view 0
+    whole; the per-view order prunes 2 of each (an odd budget: the first view takes the extra one)."""
+    scores = torch.tensor([0.1, 0.2, 0.3, 0.4, 0.9, 0.8, 0.7, 0.6])
+    candidates, blocked = torch.arange(8), torch.tensor([], dtype=torch.long)
+    views = [torch.arange(0, 4), torch.arange(4, 8)]
+    joint, _ = sel.prune_order(scores, candidates, 4, blocked)
+    assert sorted(joint.tolist()) == [4, 5, 6, 7]
+    order, n_safe = sel.per_view_prune_order(scores, candidates, 4, blocked, views)
+    assert order.tolist() == [3, 2, 4, 5] and n_safe == 4
+    order, _ = sel.per_view_prune_order(scores, candidates, 3, blocked, views)
+    assert order.tolist() == [3, 2, 4]
+    # within a view: candidates first, then the best others of that view, never a blocked one
+    order, n_safe = sel.per_view_prune_order(scores, torch.tensor([0, 6]), 4, torch.tensor([3]), views)
+    assert order.tolist() == [0, 2, 6, 4] and n_safe == 2
+
+
 def test_mean_attention_is_the_row_mean_of_the_full_map_in_any_chunking():
     # catches: a mean over heads only, a dropped last chunk, chunks that forget their own positions (causal)
     g = torch.Generator().manual_seed(0)

@@ -60,10 +60,14 @@ class BudgetedPruning(Paradigm):
         """The layer from which the pruned tokens are gone (the layers before it record action attention)."""
         prune_first_step: bool = False
         """Prune a step with no previous one by score alone (Algorithm 2 itself does not prune then)."""
+        per_view_budget: bool = False
+        """Split the budget evenly between the compressed views, each pruned from its own tokens: one
+        ranking over all views may otherwise spend the whole kept budget on one camera."""
 
         def __post_init__(self) -> None:
             super().__post_init__()
             self._put("prune_first_step", check_bool("prune_first_step", self.prune_first_step))
+            self._put("per_view_budget", check_bool("per_view_budget", self.per_view_budget))
             self._put("prune_layer", self._layer("prune_layer", self.prune_layer))
 
     options: Options
@@ -102,7 +106,11 @@ class BudgetedPruning(Paradigm):
             similarity, protected, candidates = None, blocked[:0], resolved.compress_idx
             report.add_note("first step: pruned by score alone (prune_first_step=True)")
         scores = self.scores(step.features, similarity, report, state, plan.record.ranker_rows)
-        pruned, n_safe = sel.prune_order(scores, candidates, resolved.budget, blocked)
+        if self.options.per_view_budget:
+            views = [self.layout.view_indices((v,), scores.device) for v in resolved.views]
+            pruned, n_safe = sel.per_view_prune_order(scores, candidates, resolved.budget, blocked, views)
+        else:
+            pruned, n_safe = sel.prune_order(scores, candidates, resolved.budget, blocked)
         report.pruned = int(pruned.numel())
         report.candidates = int(candidates.numel())
         report.fallback = report.pruned - n_safe
