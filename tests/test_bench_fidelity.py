@@ -29,6 +29,14 @@ def bench():
 
 
 # ---- statistics -----------------------------------------------------------------------------
+def test_settings_parse_views_booleans_and_numbers(bench):
+    parse = bench["bench_jnd"].parse_setting
+    assert parse("budgeted:0.875:compress_views=0+1").options == (("compress_views", (0, 1)),)
+    s = parse("budgeted:0.75:per_view_budget=True,prune_layer=4")
+    assert s.options == (("per_view_budget", True), ("prune_layer", 4.0)) and s.ratio == 0.75
+    assert parse("jnd_threshold:0.6:margin=0.15").options == (("margin", 0.15),)
+
+
 def test_primary_kept_is_the_first_views_share_of_the_kept_tokens(bench):
     report = jnd_patch.StepReport(step=1, policy="budgeted", ranker="jnd", num_visual=8)
     report.selected = torch.tensor([0, 1, 2, 5])  # 1 of view 0's 4 kept, 3 of view 1's
