@@ -50,13 +50,13 @@ UNTRAINED = "jnd (untrained)"
 
 def parse_setting(text: str) -> Setting:
     """``policy:ratio[:key=value,...]``, e.g. ``budgeted:0.875:compress_views=0`` or
-    ``budgeted:0.875:per_view_budget=True`` (views joined by ``+``, True / False, else a number)."""
+    ``budgeted:0.875:per_view_budget=True`` (views joined by ``+``, True / False, integers, else a float)."""
     parts = text.split(":")
     options = []
     for kv in parts[2].split(",") if len(parts) > 2 else ():
         k, v = kv.split("=")
         value = (tuple(int(x) for x in v.split("+")) if k == "compress_views" else
-                 v == "True" if v in ("True", "False") else float(v))
+                 v == "True" if v in ("True", "False") else int(v) if v.lstrip("-").isdigit() else float(v))
         options.append((k, value))
     return Setting(parts[0], float(parts[1]), tuple(options))
 

@@ -33,7 +33,8 @@ def test_settings_parse_views_booleans_and_numbers(bench):
     parse = bench["bench_jnd"].parse_setting
     assert parse("budgeted:0.875:compress_views=0+1").options == (("compress_views", (0, 1)),)
     s = parse("budgeted:0.75:per_view_budget=True,prune_layer=4")
-    assert s.options == (("per_view_budget", True), ("prune_layer", 4.0)) and s.ratio == 0.75
+    assert s.options == (("per_view_budget", True), ("prune_layer", 4)) and s.ratio == 0.75
+    assert isinstance(s.options[1][1], int)  # layer indices stay integers
     assert parse("jnd_threshold:0.6:margin=0.15").options == (("margin", 0.15),)
 
 
