@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 import random
+import statistics
 from fractions import Fraction
 
 import pytest
@@ -224,7 +225,7 @@ def test_page_rows_cells_and_order():
     lo, hi = paired.newcombe_interval(a, b, c, d)
     w = tables.wilson_interval(9, 10)
     assert j[1] == "9/10 (90.0%)" and j[2] == f"{w[0]:.1f}-{w[1]:.1f}"
-    wall = sum(12.0 + task for _, task, _ in EPISODES) / len(EPISODES)  # seconds per episode, mean
+    wall = statistics.median(12.0 + task for _, task, _ in EPISODES)  # seconds per episode
     assert j[3:8] == ["50.0", "87.5", "11.0", f"{wall:.1f}", "0"]
     assert j[8:12] == ["2 / 1", "1", f"+10.0 [{100 * lo:+.1f}, {100 * hi:+.1f}]", "10"]  # p = 2 * 4/8 -> 1
     lo, hi = paired.newcombe_interval(7, 2, 0, 1)  # jnd vs vla_cache

@@ -24,6 +24,7 @@ import argparse
 import json
 import math
 import shlex
+import statistics
 import sys
 from collections import defaultdict
 from collections.abc import Iterable, Sequence
@@ -300,6 +301,12 @@ def _mean(values: Iterable[float | None]) -> float:
     return sum(vals) / len(vals) if vals else math.nan
 
 
+def _median(values: Iterable[float | None]) -> float:
+    """The median: a row's typical episode cost, robust to an episode whose process was paused."""
+    vals = [v for v in values if v is not None and not math.isnan(v)]
+    return statistics.median(vals) if vals else math.nan
+
+
 def _per_query(e: RowEpisodes, field: str) -> float:
     """Mean over every query of the row's episodes (as ``tables``)."""
     return _mean(v for r in e.records.values() for v in r.get(field) or [])
@@ -392,8 +399,8 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
     out: list[str] = ["**Warnings:**", "", *[f"- warning: {w}" for w in warnings], ""] if warnings else []
     all_warnings: list[str] = list(warnings)
     head = ["Row", "Success", "95% CI (Wilson, %)", "Rel. FLOPs (%)", "Achieved ratio (%)", "Latency (ms)",
-            "Wall (s / episode)", "Errors", "vs vanilla: b / c", "p (McNemar)", "Δ (pp) [95% CI, Newcombe]", "Paired",
-            "Best proxy", "vs proxy: b / c", "p (McNemar)", "Δ (pp) [95% CI, Newcombe]", "Paired"]
+            "Wall (s / episode, median)", "Errors", "vs vanilla: b / c", "p (McNemar)", "Δ (pp) [95% CI, Newcombe]",
+            "Paired", "Best proxy", "vs proxy: b / c", "p (McNemar)", "Δ (pp) [95% CI, Newcombe]", "Paired"]
     for model in sorted({k.model for k in rows}):
         mrows = {k: e for k, e in rows.items() if k.model == model}
         lines, warns, paired_n = [], [], []
@@ -420,7 +427,7 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
                      "--" if math.isnan(lo) else f"{lo:.1f}-{hi:.1f}",
                      _num(100 * _per_query(e, "relative_flops"), ".1f"), _num(100 * _per_query(e, "achieved"), ".1f"),
                      _num(_per_query(e, "latency_ms"), ".1f"),
-                     _num(_mean(r.get("wall_s") for r in e.records.values()), ".1f"),
+                     _num(_median(r.get("wall_s") for r in e.records.values()), ".1f"),
                      str(sum(r.get("error") is not None for r in e.records.values())),
                      *_comparison_cells(vs_vanilla), names[proxy] if proxy else "--", *_comparison_cells(vs_proxy)]
             lines.append("| " + " | ".join(cells) + " |")
