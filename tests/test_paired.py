@@ -217,7 +217,8 @@ def cells(text: str, label: str) -> list[str]:
 
 def test_page_rows_cells_and_order():
     text, warns = paired.closed_loop_markdown(page_records())
-    labels = [ln.split("|")[1].strip() for ln in text.splitlines() if ln.startswith("| ") and "---" not in ln][1:]
+    main = text.split("`jnd` against every proxy", 1)[0]  # the main table (the every-proxy one follows)
+    labels = [ln.split("|")[1].strip() for ln in main.splitlines() if ln.startswith("| ") and "---" not in ln][1:]
     assert labels == ["vanilla", "budgeted_0.5_jnd", "budgeted_0.875_jnd", "budgeted_0.875_random",
                       "budgeted_0.875_vla_cache"]
     j = cells(text, "budgeted_0.875_jnd")
@@ -242,6 +243,17 @@ def test_page_rows_cells_and_order():
     assert "post hoc" in text and "McNemar" in text and "Newcombe (1998, method 10" in text
     assert "Wilson" in text and "not evidence that the settings are equal" in text
     assert "6 episodes" in text and "10 of 20" in text and "60.0 percentage points" in text  # 600 / 10 paired
+
+
+def test_every_proxy_table_compares_jnd_with_each_ranker_on_shared_episodes():
+    text, _ = paired.closed_loop_markdown(page_records())
+    table = text.split("`jnd` against every proxy", 1)[1].split("How to read", 1)[0]
+    lines = [ln.split(" | ") for ln in table.splitlines() if ln.startswith("| budgeted")]
+    assert [(ln[0], ln[1]) for ln in lines] == [("| budgeted_0.875_jnd", "budgeted_0.875_random"),
+                                               ("| budgeted_0.875_jnd", "budgeted_0.875_vla_cache")]
+    best = cells(text, "budgeted_0.875_jnd")[13:]  # the best-proxy column: the vla_cache line's numbers
+    assert lines[1][3:] == [*best[:3], best[3] + " |"]
+    assert "budgeted_0.5_jnd" not in table  # no proxy at that ratio: no line
 
 
 def test_best_proxy_is_highest_success_and_matched_on_options():

@@ -282,18 +282,24 @@ def vanilla_for(rows: dict[RowKey, RowEpisodes], row: RowKey) -> RowKey | None:
                 None)
 
 
-def best_proxy(rows: dict[RowKey, RowEpisodes], row: RowKey) -> RowKey | None:
-    """For a ``jnd`` row, the non-jnd ranker with the highest success rate at the same model, policy,
-    ratio, base settings and patch options (ties: more episodes, then the ranker's name). Post hoc."""
+def proxies(rows: dict[RowKey, RowEpisodes], row: RowKey) -> list[RowKey]:
+    """For a ``jnd`` row, the non-jnd rankers' rows at the same model, policy, ratio, base settings and
+    patch options, by ranker name; none for other rows."""
     if row.policy == VANILLA or row.ranker != JND:
-        return None
+        return []
     me = rows[row]
-    cands = [(k, e) for k, e in rows.items() if k.model == row.model and k.policy == row.policy
-             and k.ratio == row.ratio and k.ranker != JND and e.n and e.base_id == me.base_id
-             and e.options == me.options]
+    return sorted((k for k, e in rows.items() if k.model == row.model and k.policy == row.policy
+                   and k.ratio == row.ratio and k.ranker != JND and e.n and e.base_id == me.base_id
+                   and e.options == me.options), key=lambda k: (k.ranker, k.row_id or ""))
+
+
+def best_proxy(rows: dict[RowKey, RowEpisodes], row: RowKey) -> RowKey | None:
+    """For a ``jnd`` row, the proxy with the highest success rate (ties: more episodes, then the
+    ranker's name). Post hoc."""
+    cands = proxies(rows, row)
     if not cands:
         return None
-    return min(cands, key=lambda ke: (-ke[1].rate, -ke[1].n, ke[0].ranker, ke[0].row_id or ""))[0]
+    return min(cands, key=lambda k: (-rows[k].rate, -rows[k].n, k.ranker, k.row_id or ""))
 
 
 def _mean(values: Iterable[float | None]) -> float:
@@ -355,6 +361,18 @@ def _compare_rows(e: RowEpisodes, other: RowEpisodes, name: str, other_name: str
     warns.extend(_missing_warning(p, name, other_name))
     paired_n.append(p.n)
     return compare(p)
+
+
+def _every_proxy_lines(rows: dict[RowKey, RowEpisodes], names: dict[RowKey, str]) -> list[str]:
+    """One table line per (``jnd`` row, proxy): the comparison the best-proxy column makes, with every one
+    (a goal such as "beats every proxy" is read here; the missing episodes are warned about above)."""
+    lines = []
+    for k in sorted(rows, key=_sort_key):
+        for proxy in proxies(rows, k):
+            e = rows[proxy]
+            cells = _comparison_cells(compare(_pair(rows[k], e)))
+            lines.append(f"| {names[k]} | {names[proxy]} | {e.successes}/{e.n} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _names(rows: dict[RowKey, RowEpisodes]) -> dict[RowKey, str]:
@@ -435,6 +453,11 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
         if warns:
             out += ["**Warnings:**", "", *[f"- warning: {w}" for w in warns], ""]
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head), *lines, ""]
+        every = _every_proxy_lines(mrows, names)
+        if every:
+            out += ["`jnd` against every proxy at the same policy and ratio, each on the episodes both ran:", "",
+                    "| Row | Proxy | Proxy success | b / c | p (McNemar) | Δ (pp) [95% CI, Newcombe] | Paired |",
+                    "|---|---|---|---|---|---|---|", *every, ""]
         out += [reading_notes(max(paired_n, default=0)), ""]
         tagged = [k for k in mrows if names[k] != k.label]
         if tagged:
