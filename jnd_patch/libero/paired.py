@@ -6,7 +6,8 @@ success rates as if independent would waste that pairing (and overstate the nois
 page gives the success k/n with its Wilson interval, the efficiency columns, and two comparisons:
 the row against vanilla, and a ``jnd`` row against the best other ranker at the same policy and
 ratio. Each comparison: the discordant counts, the exact McNemar p, the success difference with
-Newcombe's (1998, method 10) hybrid score interval, and the number of paired episodes.
+Newcombe's (1998, method 10) hybrid score interval, and the number of paired episodes. A second
+table compares each ``jnd`` row with every proxy ranker at its policy and ratio, not only the best.
 
 Rows are the tables' rows: (model, policy, ratio, ranker, ``row_id``); the record's ``row_id``
 alone names the settings around the policy (dtype, device, options...), not the policy. Vanilla
