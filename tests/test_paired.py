@@ -245,6 +245,12 @@ def test_page_rows_cells_and_order():
     assert "6 episodes" in text and "10 of 20" in text and "60.0 percentage points" in text  # 600 / 10 paired
 
 
+def table_line(text: str, proxy: str) -> list[str]:
+    """The every-proxy table's line for ``proxy``."""
+    table = text.split("`jnd` against every proxy", 1)[1].split("How to read", 1)[0]
+    return [c.strip() for c in next(ln for ln in table.splitlines() if f"| {proxy} |" in ln).strip("|").split("|")]
+
+
 def test_every_proxy_table_compares_jnd_with_each_ranker_on_shared_episodes():
     text, _ = paired.closed_loop_markdown(page_records())
     table = text.split("`jnd` against every proxy", 1)[1].split("How to read", 1)[0]
@@ -254,6 +260,12 @@ def test_every_proxy_table_compares_jnd_with_each_ranker_on_shared_episodes():
     best = cells(text, "budgeted_0.875_jnd")[13:]  # the best-proxy column: the vla_cache line's numbers
     assert lines[1][3:] == [*best[:3], best[3] + " |"]
     assert "budgeted_0.5_jnd" not in table  # no proxy at that ratio: no line
+    # an episode the (not best) random row lacks: warned about once, paired on the 9 left
+    recs = [r for r in page_records() if not (r["ranker"] == "random" and r["task_id"] == 4 and r["trial"] == 1)]
+    text, warns = paired.closed_loop_markdown(recs)
+    gap = [w for w in warns if "budgeted_0.875_jnd vs budgeted_0.875_random" in w]
+    assert len(gap) == 1 and "libero_spatial/4/1" in gap[0]
+    assert table_line(text, "budgeted_0.875_random")[-1] == "9"
 
 
 def test_best_proxy_is_highest_success_and_matched_on_options():

@@ -364,14 +364,14 @@ def _compare_rows(e: RowEpisodes, other: RowEpisodes, name: str, other_name: str
     return compare(p)
 
 
-def _every_proxy_lines(rows: dict[RowKey, RowEpisodes], names: dict[RowKey, str]) -> list[str]:
+def _every_proxy_lines(rows: dict[RowKey, RowEpisodes], names: dict[RowKey, str], warns: list[str]) -> list[str]:
     """One table line per (``jnd`` row, proxy): the comparison the best-proxy column makes, with every one
-    (a goal such as "beats every proxy" is read here; the missing episodes are warned about above)."""
+    (a goal such as "beats every proxy" is read here); episodes only one side ran go to ``warns``."""
     lines = []
     for k in sorted(rows, key=_sort_key):
         for proxy in proxies(rows, k):
             e = rows[proxy]
-            cells = _comparison_cells(compare(_pair(rows[k], e)))
+            cells = _comparison_cells(_compare_rows(rows[k], e, names[k], names[proxy], warns, []))
             lines.append(f"| {names[k]} | {names[proxy]} | {e.successes}/{e.n} | " + " | ".join(cells) + " |")
     return lines
 
@@ -450,11 +450,12 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
                      str(sum(r.get("error") is not None for r in e.records.values())),
                      *_comparison_cells(vs_vanilla), names[proxy] if proxy else "--", *_comparison_cells(vs_proxy)]
             lines.append("| " + " | ".join(cells) + " |")
+        every = _every_proxy_lines(mrows, names, warns)
+        warns = list(dict.fromkeys(warns))  # the best proxy's pairing is warned about once
         out += [f"## {model}", ""]
         if warns:
             out += ["**Warnings:**", "", *[f"- warning: {w}" for w in warns], ""]
         out += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head), *lines, ""]
-        every = _every_proxy_lines(mrows, names)
         if every:
             out += ["`jnd` against every proxy at the same policy and ratio, each on the episodes both ran:", "",
                     "| Row | Proxy | Proxy success | b / c | p (McNemar) | Δ (pp) [95% CI, Newcombe] | Paired |",

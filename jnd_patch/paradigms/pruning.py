@@ -75,6 +75,8 @@ class BudgetedPruning(Paradigm):
     def __init__(self, options: Options, **context: Any) -> None:
         super().__init__(options, **context)
         self.candidate_sets = CandidateSets(options, self.layout, self.resolved.views)
+        device = self.resolved.compress_idx.device  # each view's visual indices, once (per_view_budget)
+        self.view_idx = [self.layout.view_indices((v,), device) for v in self.resolved.views]
 
     def layer_options(self) -> dict[str, tuple[int, ...]]:
         return {"prune_layer": (self.options.prune_layer,)}
@@ -107,8 +109,7 @@ class BudgetedPruning(Paradigm):
             report.add_note("first step: pruned by score alone (prune_first_step=True)")
         scores = self.scores(step.features, similarity, report, state, plan.record.ranker_rows)
         if self.options.per_view_budget:
-            views = [self.layout.view_indices((v,), scores.device) for v in resolved.views]
-            pruned, n_safe = sel.per_view_prune_order(scores, candidates, resolved.budget, blocked, views)
+            pruned, n_safe = sel.per_view_prune_order(scores, candidates, resolved.budget, blocked, self.view_idx)
         else:
             pruned, n_safe = sel.prune_order(scores, candidates, resolved.budget, blocked)
         report.pruned = int(pruned.numel())
