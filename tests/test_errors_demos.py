@@ -241,3 +241,41 @@ def test_a_problem_info_that_is_no_json_object_is_an_error(path: Path, tmp_path:
         f["data"].attrs["problem_info"] = "{language_instruction: soup"
     with pytest.raises(DemoFileError, match=r"data.attrs\['problem_info'\] is not a JSON object"):
         _cache(path.parent, tmp_path / "cache")
+
+
+_HOLD = """
+import sys, time, h5py
+with h5py.File(sys.argv[1], "a"):
+    print("held", flush=True)
+    time.sleep(float(sys.argv[2]))
+"""
+
+
+def _hold(path: Path, seconds: float):
+    """Another process holding ``path`` open, as a second takeover shard does while it writes."""
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-c", _HOLD, str(path), str(seconds)], stdout=subprocess.PIPE, text=True)
+    assert p.stdout.readline().strip() == "held"
+    return p
+
+
+def test_a_writer_waits_for_another_shards_hold_on_the_task_file(tmp_path: Path):
+    # Two takeover shards append to the same task file; HDF5's lock refused the second opener with
+    # BlockingIOError and killed that shard (seen in a real run). Planted: open with h5py.File(path, "a")
+    # directly in write_demo again and this test fails with BlockingIOError.
+    path = _write(tmp_path, n=1)
+    holder = _hold(path, 1.5)
+    demos.write_demo(path, TASK, _fake_result(1))
+    assert holder.wait() == 0
+    assert demos.existing_demos(path) == {0, 1}
+
+
+def test_a_task_file_locked_too_long_is_a_clear_error(tmp_path: Path):
+    path = _write(tmp_path, n=1)
+    holder = _hold(path, 3.0)
+    with pytest.raises(demos.JNDPatchError, match="locked by another process.*rerun"):
+        with demos.open_for_append(path, wait_s=0.5):
+            pass
+    holder.wait()

@@ -29,6 +29,7 @@ import os
 import time
 import zlib
 from collections.abc import Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,6 +39,7 @@ from ..errors import JNDPatchError
 from . import hdf5, protocol
 
 MAX_ATTEMPTS = 5  # fresh initial states tried per demonstration index before giving up
+LOCK_WAIT_S = 300.0  # how long a writer waits for another shard's hold on a task file
 ORDER_BLOCK = 25  # demonstration indices per task before the next task's turn (few environment switches)
 
 
@@ -150,13 +152,34 @@ def demo_file(out_dir: Path, task_name: str) -> Path:
     return out_dir / f"{task_name}{hdf5.FILE_SUFFIX}"
 
 
-def existing_demos(path: Path) -> set[int]:
-    """Indices of the complete demonstrations a file holds (a torn one is removed)."""
+@contextmanager
+def open_for_append(path: Path, wait_s: float = LOCK_WAIT_S):
+    """``h5py.File(path, "a")``, waiting while another process holds the file.
+
+    Shards that record into the same task file (``training.takeover``) open it briefly, one at a
+    time; HDF5's lock refuses a second opener with ``BlockingIOError`` instead of queueing it."""
     import h5py
 
+    deadline = time.monotonic() + wait_s
+    while True:
+        try:
+            f = h5py.File(path, "a")
+            break
+        except BlockingIOError as e:
+            if time.monotonic() > deadline:
+                raise JNDPatchError(f"{path} stayed locked by another process for {wait_s:.0f} s; stop the "
+                                    f"other writer (or the reader holding it open) and rerun: a rerun "
+                                    f"adds only what is missing") from e
+            time.sleep(0.2)
+    with f:
+        yield f
+
+
+def existing_demos(path: Path) -> set[int]:
+    """Indices of the complete demonstrations a file holds (a torn one is removed)."""
     if not path.exists():
         return set()
-    with h5py.File(path, "a") as f:
+    with open_for_append(path) as f:
         if "data" not in f:
             return set()
         have = set()
@@ -186,11 +209,9 @@ def _file_attrs(f, task, res: int) -> None:
 
 def write_demo(path: Path, task, result: dict) -> None:
     """Append one successful demonstration as ``data/demo_<index>`` (marked complete last)."""
-    import h5py
-
     spec: DemoSpec = result["spec"]
     d = result["data"]
-    with h5py.File(path, "a") as f:
+    with open_for_append(path) as f:
         _file_attrs(f, task, spec.res)
         g = f["data"].create_group(f"demo_{spec.index}")
         for k in ("actions", "states", "rewards", "dones"):
@@ -298,5 +319,5 @@ if __name__ == "__main__":  # pragma: no cover
     raise SystemExit(main())
 
 
-__all__ = ["DemoSpec", "collect_demos", "demo_file", "existing_demos", "main", "record_demo", "run_expert",
-           "write_demo"]
+__all__ = ["DemoSpec", "collect_demos", "demo_file", "existing_demos", "main", "open_for_append", "record_demo",
+           "run_expert", "write_demo"]
