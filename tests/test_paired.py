@@ -283,6 +283,27 @@ def test_best_proxy_is_highest_success_and_matched_on_options():
     assert paired.vanilla_for(paired.group_rows(recs + seed), RowKey("m", "budgeted", 0.875, "jnd", "R9")) is None
 
 
+def test_models_are_compared_episode_by_episode_on_the_settings_both_ran():
+    # a policy ("m") and its fine-tuned successor ("n"): vanilla against vanilla, and a shared setting
+    old = row("none", 0, "-", [1, 1, 0, 0, 0, 0, 0, 1, 0, 0])
+    new = row("none", 0, "-", [1, 1, 1, 1, 1, 0, 0, 0, 0, 1], model="n", base_id="N")
+    new_j = row("budgeted", 0.875, "jnd", [1, 0, 0, 0, 0, 0, 0, 0, 0, 1], model="n", base_id="N", row_id="S")
+    old_j = row("budgeted", 0.875, "jnd", [0] * 9, eps=EPISODES[:9])  # one episode short
+    only_old = row("budgeted", 0.875, "random", [0] * 10)
+    text, warns = paired.closed_loop_markdown(old + new + new_j + old_j + only_old)
+    table = text.split("## Models against each other", 1)[1]
+    lines = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip("|").split("|")] for ln in table.splitlines()
+             if ln.startswith("| ") and "---" not in ln and "Setting" not in ln}
+    assert set(lines) == {"vanilla", "budgeted_0.875_jnd"}  # random: only m ran it
+    lo, hi = paired.newcombe_interval(2, 4, 1, 3)  # both 2, only n 4, only m 1, neither 3
+    assert lines["vanilla"][1:] == ["n", "m", "6/10", "3/10", "4 / 1", f"{paired.mcnemar_exact(4, 1):.2g}",
+                                    f"+30.0 [{100 * lo:+.1f}, {100 * hi:+.1f}]", "10"]
+    assert lines["budgeted_0.875_jnd"][-4:-2] == ["1 / 0", "1"] and lines["budgeted_0.875_jnd"][-1] == "9"
+    assert any("n: budgeted_0.875_jnd vs m: budgeted_0.875_jnd: 1 episode(s)" in w and "libero_spatial/4/1" in w
+               for w in warns)
+    assert "## Models against each other" not in paired.closed_loop_markdown(old + old_j)[0]  # one model: no table
+
+
 def test_page_does_not_depend_on_record_order():
     recs = page_records()
     first, _ = paired.closed_loop_markdown(recs)

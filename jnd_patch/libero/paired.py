@@ -376,6 +376,27 @@ def _every_proxy_lines(rows: dict[RowKey, RowEpisodes], names: dict[RowKey, str]
     return lines
 
 
+def _model_pairs_lines(rows: dict[RowKey, RowEpisodes], names: dict[RowKey, str], warns: list[str]) -> list[str]:
+    """One table line per setting label that two models both ran (the later-named model against the
+    earlier): a policy against its fine-tuned successor, episode by episode (e.g. vanilla of a DAgger
+    round against the policy it started from). A label one model ran with several settings pairs by
+    row id. Episodes only one model ran go to ``warns``."""
+    models = sorted({k.model for k in rows})
+    lines = []
+    for i, first in enumerate(models):
+        for second in models[i + 1:]:
+            for k in sorted((k for k in rows if k.model == second), key=_sort_key):
+                same = [o for o in rows if o.model == first and o.label == k.label]
+                if len(same) > 1:  # one label run with several settings: only the same row id matches
+                    same = [o for o in same if o.row_id == k.row_id]
+                for o in same[:1]:
+                    name, other = f"{second}: {names[k]}", f"{first}: {names[o]}"
+                    cells = _comparison_cells(_compare_rows(rows[k], rows[o], name, other, warns, []))
+                    lines.append(f"| {names[k]} | {second} | {first} | {rows[k].successes}/{rows[k].n} | "
+                                 f"{rows[o].successes}/{rows[o].n} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def _names(rows: dict[RowKey, RowEpisodes]) -> dict[RowKey, str]:
     """Row labels, tagged with the row id where one label of a model has several settings."""
     seen: dict[tuple[str, str], int] = defaultdict(int)
@@ -470,6 +491,18 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
                 out.append(f"- [{k.row_id}] {k.label}: {setting}")
             out.append("")
         all_warnings += [f"{model}: {w}" for w in warns]
+    warns = []
+    across = _model_pairs_lines(rows, names, warns)
+    if across:
+        warns = list(dict.fromkeys(warns))
+        out += ["## Models against each other", "",
+                "Each setting that two models both ran, the later-named model against the earlier, on the episodes "
+                "both ran; the tests are those above.", ""]
+        if warns:
+            out += ["**Warnings:**", "", *[f"- warning: {w}" for w in warns], ""]
+        out += ["| Setting | Model | Against | Success | Its success | b / c | p (McNemar) | "
+                "Δ (pp) [95% CI, Newcombe] | Paired |", "|---|---|---|---|---|---|---|---|---|", *across, ""]
+        all_warnings += warns
     return "\n".join(out).rstrip() + "\n", all_warnings
 
 
