@@ -31,9 +31,10 @@ run() {  # TRIALS then the row's flags
 run "$KEY_TRIALS" --policy none
 run "$KEY_TRIALS" --policy budgeted --ratio 0.875 --ranker jnd vla_pruner vla_cache
 run "$KEY_TRIALS" --policy jnd_threshold --ratio "$CAP" --option margin="$MARGIN"
+# "jnd beats every proxy" needs every proxy at 0.875 on the same episodes
+run "$KEY_TRIALS" --policy budgeted --ratio 0.875 --ranker fastv random
 [ "$FAMILY" = openvla ] && run "$KEY_TRIALS" --policy strict_guarded --ratio 0.8 --ranker jnd vla_cache
 # the other rows
-run "$OTHER_TRIALS" --policy budgeted --ratio 0.875 --ranker fastv random
 run "$OTHER_TRIALS" --policy budgeted --ratio 0.75 --ranker jnd vla_pruner vla_cache fastv random
 run "$OTHER_TRIALS" --policy strict_guarded --ratio 0.6 --ranker jnd vla_cache
 run "$OTHER_TRIALS" --policy soft --ratio 0.6 --ranker jnd vla_cache
