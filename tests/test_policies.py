@@ -94,6 +94,39 @@ def test_cache_maps_gripper_and_chunks_within_episodes(demo_dir: Path, tmp_path:
     assert again.frames.filename == cache.frames.filename  # unchanged demos: reused
 
 
+def test_a_second_cache_build_waits_for_the_first_and_reuses_it(demo_dir: Path, tmp_path: Path,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two fine-tunes started side by side share DEMOS/.bc-cache: the second must wait for the first's
+    build (not truncate its memory-mapped frames under it) and then reuse it. Planted bug, reproducible:
+    replace the ``with _exclusive(...)`` block in ``policy_data.build_cache`` by its ``_write_cache``
+    call -> the waiting build writes the cache again (``writes`` below is not empty)."""
+    import fcntl
+    import shutil
+    import threading
+
+    built = bc_data.build_cache(demo_dir, tmp_path / "elsewhere", progress=False)  # the other process's build
+    writes: list[Path] = []
+    real_write = bc_data._write_cache
+    monkeypatch.setattr(bc_data, "_write_cache", lambda root, *a: (writes.append(root), real_write(root, *a)))
+    root = tmp_path / "cache"
+    root.mkdir()
+    got: dict = {}
+    thread = threading.Thread(target=lambda: got.update(cache=bc_data.build_cache(demo_dir, root, progress=False)))
+    with open(root / ".lock", "a") as other:
+        fcntl.flock(other, fcntl.LOCK_EX)  # the other process is building
+        thread.start()
+        thread.join(0.5)
+        assert writes == [], "the second build did not wait for the first"
+        assert thread.is_alive() and not (root / "meta.json").exists()
+        for name in ("frames.npy", "actions.npy", "proprio.npy", "episode.npy", "step.npy", "meta.json"):
+            shutil.copy(built.root / name, root / name)  # ... and finishes (meta.json last)
+        fcntl.flock(other, fcntl.LOCK_UN)
+    thread.join(30)
+    assert not thread.is_alive() and writes == []  # reused, not written again
+    np.testing.assert_array_equal(got["cache"].frames, built.frames)
+    np.testing.assert_array_equal(got["cache"].actions, built.actions)
+
+
 def test_normaliser_and_action_tokens_follow_openvla() -> None:
     norm = Normaliser({"q01": [-0.5] * 6 + [0.0], "q99": [0.5] * 6 + [1.0], "mask": [True] * 6 + [False]})
     a = np.array([0.25, -0.5, 0.5, 0.0, 1.0, -1.0, 1.0])

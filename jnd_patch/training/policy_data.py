@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+from contextlib import contextmanager
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -66,8 +67,6 @@ def build_cache(demos: str | os.PathLike, cache_dir: str | os.PathLike, views: i
     DemoFileWarning. ``report`` of the returned cache counts what was kept and why the rest was not
     (printed in one line when ``progress``).
     """
-    from tqdm.auto import tqdm
-
     files = demo_files(demos)
     rows, report = usable_demos(files, views)
     report.announce(echo=progress)
@@ -75,12 +74,45 @@ def build_cache(demos: str | os.PathLike, cache_dir: str | os.PathLike, views: i
         raise DemoFileError(f"no usable demonstrations in {demos}: {report.line()}")
     key = [[p.name, n, t] for p, n, t, _ in rows]
     root = Path(cache_dir)
+    if not _is_current(root, key, views):
+        root.mkdir(parents=True, exist_ok=True)
+        with _exclusive(root / ".lock", echo=progress):  # a second trainer waits, then reuses this build
+            if not _is_current(root, key, views):
+                _write_cache(root, files, rows, key, views, progress)
+    return replace(load_cache(root), report=report)
+
+
+def _is_current(root: Path, key: list, views: int) -> bool:
     meta_path = root / "meta.json"
-    if meta_path.exists():
-        meta = json.loads(meta_path.read_text())
-        if meta.get("format") == CACHE_FORMAT and meta.get("demos") == key and meta.get("views") >= views:
-            return replace(load_cache(root), report=report)
-    root.mkdir(parents=True, exist_ok=True)
+    if not meta_path.exists():
+        return False
+    meta = json.loads(meta_path.read_text())
+    return meta.get("format") == CACHE_FORMAT and meta.get("demos") == key and meta.get("views") >= views
+
+
+@contextmanager
+def _exclusive(path: Path, echo: bool):
+    """An exclusive ``flock`` on ``path`` for the block: two processes never build one cache at once
+    (the second would truncate the first's memory-mapped frames under it)."""
+    import fcntl
+
+    with open(path, "a") as f:
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if echo:
+                print(f"waiting for another process building {path.parent} ...", flush=True)
+            fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _write_cache(root: Path, files: list[Path], rows: list, key: list, views: int, progress: bool) -> None:
+    from tqdm.auto import tqdm
+
+    meta_path = root / "meta.json"
     meta_path.unlink(missing_ok=True)  # written last: a torn build is rebuilt
     total = sum(t for _, _, t, _ in rows)
     frames = np.lib.format.open_memmap(root / "frames.npy", mode="w+", dtype=np.uint8,
@@ -118,7 +150,6 @@ def build_cache(demos: str | os.PathLike, cache_dir: str | os.PathLike, views: i
     meta = {"format": CACHE_FORMAT, "demos": key, "views": views, "instructions": instructions,
             "files": [p.name for p in files], "frames": total}
     meta_path.write_text(json.dumps(meta))
-    return replace(load_cache(root), report=report)
 
 
 def load_cache(root: str | os.PathLike) -> DemoCache:
