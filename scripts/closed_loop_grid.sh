@@ -20,6 +20,9 @@ KEY_TRIALS=${KEY_TRIALS:-10}      # the rows the goals name: >= 100 episodes eac
 OTHER_TRIALS=${OTHER_TRIALS:-5}   # the others start on a subset of the same states
 FAMILY=${FAMILY:-oft}
 CAP=0.6; [ "$FAMILY" = openvla ] && CAP=0.8
+# one thread per shard for torch and for the renderer (llvmpipe): without LP_NUM_THREADS=1 two shards
+# oversubscribe the cores and an episode takes several times longer
+export MUJOCO_GL=${MUJOCO_GL:-egl} LP_NUM_THREADS=${LP_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 
 run() {  # TRIALS then the row's flags
   local trials=$1; shift
