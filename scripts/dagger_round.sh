@@ -1,0 +1,75 @@
+#!/usr/bin/env bash
+# One DAgger round by expert takeover on the suite OFT policy (docs/training.md#dagger-by-expert-takeover),
+# end to end and resumable: every stage skips what is already on disk, so after a kill the same command
+# goes on where it stopped. Both cores work in every stage (two processes, one thread each).
+#
+#   WORK=/path/with/30GB nohup bash scripts/dagger_round.sh > dagger.log 2>&1 &
+#
+# Stages: (1) the suite's 500 demonstrations (skipped if DEMOS holds them), (2) 200 takeover episodes from
+# the policy's training-demo states, (3) two fine-tunes side by side (lr 1e-4 and 3e-4, 1,500 steps),
+# (4) the old policy and both fine-tunes vanilla on the initial states of the policy's held-out demos,
+# (5) the winner by the rule fixed in advance (highest held-out-demo success, ties: the lower held-out
+# chunk L1), (6) the winner on the benchmark's initial states (100 episodes), paired with the old policy.
+# The benchmark's states are used only in stage 6, after the choice.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+: "${WORK:?set WORK (a directory with about 30 GB free)}"
+MODEL=${MODEL:-checkpoints/bc-oft-object}
+DEMOS=${DEMOS:-$WORK/suite-demos}
+export MUJOCO_GL=${MUJOCO_GL:-egl} LP_NUM_THREADS=${LP_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
+mkdir -p "$WORK/logs"
+stage() { echo "== $(date -u +%H:%M:%S) $*"; }
+both() {  # CMD... with SHARD replaced by 0/2 and 1/2, side by side
+  local i pids=()
+  for i in 0 1; do "${@//SHARD/$i/2}" > "$WORK/logs/$STEP-$i.log" 2>&1 & pids+=($!); done
+  for i in "${pids[@]}"; do wait "$i"; done
+}
+
+STEP=demos; stage "1. demonstrations -> $DEMOS"
+python -m jnd_patch.libero.demos --suite libero_object --demos-per-task 50 --workers 2 --out "$DEMOS" \
+  --no-progress > "$WORK/logs/demos.log" 2>&1
+
+STEP=takeover; stage "2. takeover episodes -> $WORK/takeover"
+both python -m jnd_patch.training.takeover --model "$MODEL" --demos "$DEMOS" --trials 10 --draws 2 \
+  --max-takeover 160 --out "$WORK/takeover" --shard SHARD --no-progress
+
+STEP=finetune; stage "3. fine-tunes -> $WORK/runs"
+pids=()
+for lr in 1e-4 3e-4; do
+  python -m jnd_patch.training.policy_train --demos "$DEMOS" --extra-demos "$WORK/takeover" --init "$MODEL" \
+    --out "$WORK/runs/dagger1-lr$lr" --steps 1500 --lr "$lr" --eval-every 250 --save-every 250 \
+    --eval-frames 512 --resume --no-progress > "$WORK/logs/finetune-lr$lr.log" 2>&1 & pids+=($!)
+done
+for p in "${pids[@]}"; do wait "$p"; done
+
+STEP=heldout; stage "4. vanilla on the held-out demos' initial states -> $WORK/heldout"
+for m in "$MODEL" "$WORK/runs/dagger1-lr1e-4" "$WORK/runs/dagger1-lr3e-4"; do
+  both python examples/libero_rollout.py --model "$m" --suite libero_object --init-states "heldout-demos:$DEMOS" \
+    --trials 5 --policy none --out "$WORK/heldout" --shard SHARD --no-progress
+done
+python -m jnd_patch.libero.paired --out "$WORK/heldout" --markdown "$WORK/heldout-paired.md"
+
+STEP=choose; stage "5. the winner"
+WINNER=$(python - "$WORK" <<'EOF'
+import json, sys
+from pathlib import Path
+from jnd_patch.libero.records import read_records
+work = Path(sys.argv[1])
+runs = [work / "runs" / f"dagger1-lr{lr}" for lr in ("1e-4", "3e-4")]
+recs = [r for r in read_records(work / "heldout") if not r.get("interrupted")]
+def score(run):
+    mine = [r for r in recs if Path(r["model"]).resolve() == run.resolve()]
+    l1 = json.loads((run / "config.json").read_text())["provenance"]["final"]["heldout"]["l1"]
+    print(f"{run.name}: {sum(r['success'] for r in mine)}/{len(mine)} held-out-demo episodes, held-out L1 {l1:.4f}",
+          file=sys.stderr)
+    return (sum(bool(r["success"]) for r in mine) / max(len(mine), 1), -l1)
+print(max(runs, key=score))
+EOF
+)
+echo "winner: $WINNER"
+
+STEP=bench; stage "6. $WINNER on the benchmark's states -> $WORK/bench"
+both python examples/libero_rollout.py --model "$WINNER" --suite libero_object --trials 10 --policy none \
+  --out "$WORK/bench" --shard SHARD --no-progress
+stage "done: compare with the old policy's vanilla row, e.g."
+echo "python -m jnd_patch.libero.paired --out GRID $WORK/bench --markdown docs/results/dagger-oft.md"
