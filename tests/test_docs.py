@@ -76,6 +76,39 @@ def test_slugs_follow_github():
     assert slug("The import rule (rooms)") == "the-import-rule-rooms"
 
 
+def _paired_pages_on_committed_records() -> list[Path]:
+    """Results pages written by ``jnd_patch.libero.paired`` from records kept in the repository."""
+    out = []
+    for page in sorted(RESULTS.glob("*.md")):
+        found = WRITTEN_BY.findall(page.read_text())
+        if found and found[0].startswith("python -m jnd_patch.libero.paired ") and "docs/results/records/" in found[0]:
+            out.append(page)
+    return out
+
+
+@pytest.mark.parametrize("page", _paired_pages_on_committed_records(), ids=lambda p: p.name)
+def test_a_page_on_committed_records_regenerates_identically(page: Path, tmp_path: Path, monkeypatch, capsys):
+    """The closed-loop table is the script's output on the committed records, not an edit: rerunning
+    the page's own command (from the repository root, into a scratch file) gives the same page but
+    for the commit and machine lines. Fails if a number on the page is changed by hand or the records
+    and the page are committed out of step (regenerate the page from the records you commit)."""
+    import shlex
+
+    from jnd_patch.libero import paired
+
+    argv = shlex.split(WRITTEN_BY.findall(page.read_text())[0])[3:]
+    at = argv.index("--markdown")
+    argv[at + 1] = str(tmp_path / page.name)
+    monkeypatch.chdir(ROOT)
+    assert paired.main(argv) == 0
+    capsys.readouterr()
+
+    def body(text: str) -> list[str]:
+        return [line for line in text.splitlines() if not line.startswith(("- Commit:", "- Machine:", "- Written by:"))]
+
+    assert body((tmp_path / page.name).read_text()) == body(page.read_text())
+
+
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.relative_to(ROOT).as_posix())
 def test_relative_links_resolve(doc: Path):
     broken = []
