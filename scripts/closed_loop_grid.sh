@@ -32,10 +32,10 @@ run() {  # TRIALS then the row's flags
 
 # key rows first, so that a stopped grid holds them on the most states
 run "$KEY_TRIALS" --policy none
-run "$KEY_TRIALS" --policy budgeted --ratio 0.875 --ranker jnd vla_pruner vla_cache
-run "$KEY_TRIALS" --policy jnd_threshold --ratio "$CAP" --option margin="$MARGIN"
 # "jnd beats every proxy" needs every proxy at 0.875 on the same episodes
-run "$KEY_TRIALS" --policy budgeted --ratio 0.875 --ranker fastv random
+run "$KEY_TRIALS" --policy budgeted --ratio 0.875 --ranker jnd fastv random
+run "$KEY_TRIALS" --policy budgeted --ratio 0.875 --ranker vla_pruner vla_cache
+run "$KEY_TRIALS" --policy jnd_threshold --ratio "$CAP" --option margin="$MARGIN"
 [ "$FAMILY" = openvla ] && run "$KEY_TRIALS" --policy strict_guarded --ratio 0.8 --ranker jnd vla_cache
 # the other rows
 run "$OTHER_TRIALS" --policy budgeted --ratio 0.75 --ranker jnd vla_pruner vla_cache fastv random
