@@ -5,7 +5,10 @@ suite, task, trial): the record's ``actions_sha256`` (every executed action's fl
 success, steps and per-query FLOPs / achieved ratios are equal run for run. On a GPU, kernels
 may reduce in another order (cuBLAS / SDPA algorithm choice, bf16), so actions can differ in
 their last bits and an episode near a decision boundary can end differently; compare GPU
-runs by their success rates, not episode by episode across machines.
+runs by their success rates, not episode by episode across machines. The same holds, more
+rarely, across CPU models: the shipped OFT policy's 100 vanilla episodes of the closed-loop grid
+had 34 successes on a 2.0 GHz Xeon against 31 on an AMD EPYC (tasks 3 and 5 differ; other
+floating-point kernels), so each record names the CPU it ran on (``cpu``).
 """
 
 import os
@@ -20,6 +23,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from shipped import SHIPPED
 
+from jnd_patch import pages
 from jnd_patch.families.loading import policy_dtype
 from jnd_patch.libero import records
 from jnd_patch.libero.config import RolloutConfig, Setting
@@ -97,6 +101,7 @@ def test_same_command_twice_and_two_accelerate_shards_give_identical_episodes(tm
         runs.append(_records(tmp_path / name))
     assert len(runs[0]) == 4 and runs[0] == runs[1]
     assert len({r["actions_sha256"] for r in runs[0].values()}) > 1  # the digest sees what was done
+    assert {r["cpu"] for r in records.read_records(tmp_path / "first")} == {pages.cpu_model()}  # where they ran
     # accelerate's --cpu launcher starts one process (multi-CPU is left to mpirun); --multi_gpu starts two
     # through torch.distributed.run, with CUDA hidden, and HF_HOME keeps this machine's accelerate config out.
     env = {**os.environ, "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),

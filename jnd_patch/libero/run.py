@@ -22,6 +22,7 @@ from tqdm import tqdm
 from ..errors import JNDPatchError
 from ..estimators import load_estimator
 from ..families.loading import TINY, Policy, load_policy, policy_dtype, resolve_device
+from ..pages import cpu_model
 from ..patch import apply
 from . import protocol
 from .config import VANILLA, RolloutConfig, Setting, check_config, expand
@@ -322,7 +323,7 @@ class Rollout:
             "latency_ms": [x.latency_ms for x in q], "flops": [x.flops for x in q],
             "relative_flops": [x.relative_flops for x in q], "achieved": [x.achieved for x in q],
             "prefill_tokens": loaded.policy.prefill_tokens(task.instruction),
-            "timing": result.timing, "device": str(self.device), "dtype": loaded.policy.dtype_name,
+            "timing": result.timing, "device": str(self.device), "cpu": cpu_model(), "dtype": loaded.policy.dtype_name,
             "shard": list(self.cfg.shard), "frames": pictures[0], "sheet": pictures[1], "wall_s": wall_s,
             "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
         }
