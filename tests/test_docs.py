@@ -76,32 +76,31 @@ def test_slugs_follow_github():
     assert slug("The import rule (rooms)") == "the-import-rule-rooms"
 
 
-def _paired_pages_on_committed_records() -> list[Path]:
-    """Results pages written by ``jnd_patch.libero.paired`` from records kept in the repository."""
+REGENERATED = ("python -m jnd_patch.libero.paired ", "python examples/libero_rollout.py --merge ")
+
+
+def _pages_on_committed_records() -> list[Path]:
+    """Results pages whose command only reads rollout records kept in the repository."""
     out = []
     for page in sorted(RESULTS.glob("*.md")):
         found = WRITTEN_BY.findall(page.read_text())
-        if found and found[0].startswith("python -m jnd_patch.libero.paired ") and "docs/results/records/" in found[0]:
+        if found and found[0].startswith(REGENERATED) and "docs/results/records/" in found[0]:
             out.append(page)
     return out
 
 
-@pytest.mark.parametrize("page", _paired_pages_on_committed_records(), ids=lambda p: p.name)
-def test_a_page_on_committed_records_regenerates_identically(page: Path, tmp_path: Path, monkeypatch, capsys):
-    """The closed-loop table is the script's output on the committed records, not an edit: rerunning
+@pytest.mark.parametrize("page", _pages_on_committed_records(), ids=lambda p: p.name)
+def test_a_page_on_committed_records_regenerates_identically(page: Path, tmp_path: Path):
+    """The closed-loop tables are the scripts' output on the committed records, not an edit: rerunning
     the page's own command (from the repository root, into a scratch file) gives the same page but
     for the commit and machine lines. Fails if a number on the page is changed by hand or the records
     and the page are committed out of step (regenerate the page from the records you commit)."""
     import shlex
+    import subprocess
 
-    from jnd_patch.libero import paired
-
-    argv = shlex.split(WRITTEN_BY.findall(page.read_text())[0])[3:]
-    at = argv.index("--markdown")
-    argv[at + 1] = str(tmp_path / page.name)
-    monkeypatch.chdir(ROOT)
-    assert paired.main(argv) == 0
-    capsys.readouterr()
+    argv = shlex.split(WRITTEN_BY.findall(page.read_text())[0])
+    argv[argv.index("--markdown") + 1] = str(tmp_path / page.name)
+    subprocess.run([sys.executable, *argv[1:]], cwd=ROOT, check=True, capture_output=True, timeout=300)
 
     def body(text: str) -> list[str]:
         return [line for line in text.splitlines() if not line.startswith(("- Commit:", "- Machine:", "- Written by:"))]
