@@ -360,3 +360,56 @@ def test_bench_query_times_every_row_on_the_same_queries(bench, demo_file, tmp_p
         with pytest.raises(SystemExit):
             bench_query.parse_args([*common, *bad])
         assert why in capsys.readouterr().err
+
+
+# ---- bench_lost_episodes: which episodes, and the replay cache ------------------------------------
+@pytest.fixture(scope="module")
+def lost():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        yield importlib.import_module("bench_lost_episodes")
+    finally:
+        sys.path.remove(str(ROOT / "benchmarks"))
+
+
+def test_lost_and_kept_are_the_episodes_vanilla_won_split_by_the_row(lost):
+    from test_paired import rec
+
+    eps = [("libero_object", t, i) for t in range(2) for i in range(3)]
+    vanilla = [True, True, False, True, True, False]
+    row = [False, True, True, False, True]  # the last episode is not in the row: neither group
+    records = [rec("none", 0.0, "-", e, s) for e, s in zip(eps, vanilla, strict=True)]
+    records += [rec("budgeted", 0.875, "jnd", e, s) for e, s in zip(eps, row, strict=False)]
+    records += [rec("budgeted", 0.875, "random", e, True, row_id="Q") for e in eps]
+    groups, vanilla_records = lost.split_episodes(records, "budgeted_0.875_jnd")
+    assert groups == {"lost": [eps[0], eps[3]], "kept": [eps[1], eps[4]]}
+    assert set(vanilla_records) == set(eps)
+    with pytest.raises(jnd_patch.JNDPatchError, match="budgeted_0.875_jnd"):  # names the rows there are
+        lost.split_episodes(records, "budgeted_0.5_jnd")
+
+
+def test_per_episode_and_phase_cut_pairs_back_into_episodes(lost):
+    assert lost.per_episode([1.0, 2.0, 3.0, 4.0, 5.0], [2, 0, 3]) == [[1.0, 2.0], [], [3.0, 4.0, 5.0]]
+    with pytest.raises(ValueError, match="do not fill"):
+        lost.per_episode([1.0, 2.0], [3])
+    open_chunk, closed_chunk = torch.ones(8, 7), torch.zeros(8, 7)
+    mostly_open = torch.ones(8, 7)
+    mostly_open[:3, 6] = 0.0
+    # the first query of each episode is not scored (no previous step), so it has no phase either
+    phases = lost.gripper_open([[closed_chunk, open_chunk, mostly_open], [open_chunk, closed_chunk]])
+    assert phases == [True, True, False]
+
+
+def test_the_replay_cache_is_used_only_when_its_actions_match_the_record(lost, tmp_path):
+    from safetensors.numpy import save_file
+
+    ep = ("libero_object", 3, 4)
+    frames = np.arange(2 * 2 * 224 * 224 * 3, dtype=np.int64).astype(np.uint8).reshape(2, 2, 224, 224, 3)
+    proprio = np.array([[0.5] * 8, [0.25] * 8], dtype=np.float32)
+    save_file({"frames": frames, "steps": np.array([0, 8]), "proprio": proprio},
+              str(lost.frames_file(tmp_path, ep)), metadata={"instruction": "pick it", "actions_sha256": "abc"})
+    # no policy is needed: a cached episode is not rolled out again
+    assert lost.replay_vanilla(None, ep, {"actions_sha256": "abd", "seed": 7}, tmp_path) is None
+    obs = lost.replay_vanilla(None, ep, {"actions_sha256": "abc", "seed": 7}, tmp_path)
+    assert [o.step for o in obs] == [0, 8] and {o.instruction for o in obs} == {"pick it"}
+    assert np.array_equal(obs[1].frames, frames[1]) and np.array_equal(obs[1].proprio, proprio[1])

@@ -1,0 +1,230 @@
+"""Why a compressed row loses the episodes vanilla wins: open-loop deviation on those episodes' own states.
+
+The open-loop tables score rankers on held-out demonstrations, the expert's states. A closed-loop
+row can lose for reasons those tables do not see: the policy's own states, or a few large errors
+at the grasp that a mean hides. This script takes a grid's records (``--records``, as
+``python -m jnd_patch.libero.paired`` reads them) and splits the benchmark episodes vanilla won
+into *lost* (the ``--lost`` row failed them) and *kept* (it succeeded too). It replays each
+vanilla episode exactly (its actions' digest must equal the record's; an episode that does not,
+e.g. recorded on another CPU model, is named and skipped), keeps every query's observation, and
+scores each ranker of ``--settings`` on those states as ``bench_jnd.py`` does on demonstrations
+(``fidelity.run``: a patched run's chunk against vanilla's on the same observation, stale state
+from the patched run's own previous query).
+
+Printed per group: the fidelity table, the worst query of each episode, the deviation split by
+the phase vanilla is in (gripper open: reaching and grasping; closed: carrying), and ``jnd``
+against every proxy on the same pairs (sign test, bootstrap interval). The states are the
+benchmark's: this is a diagnosis of a result, never a place to choose a setting.
+
+    python benchmarks/bench_lost_episodes.py --model checkpoints/bc-oft-object \\
+        --records docs/results/records/closed-loop-oft --lost budgeted_0.875_jnd --settings budgeted:0.875 \\
+        --rankers jnd fastv random vla_cache vla_pruner --frames out/lost-frames \\
+        --markdown docs/results/lost-episodes-oft.md
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from bench_jnd import RANDOM_SEEDS, parse_setting
+from fidelity import (
+    GRIPPER_OPEN,
+    Result,
+    fidelity_table,
+    paired,
+    paired_table,
+    run,
+    vanilla_responses,
+)
+from results_page import add_markdown_argument, recorded
+from safetensors.numpy import load_file, save_file
+
+import jnd_patch
+from jnd_patch.errors import JNDPatchError
+from jnd_patch.libero import paired as closed_loop
+from jnd_patch.training.data import ObservationSample
+
+Episode = tuple[str, int, int]  # (suite, task id, trial), as the records name one
+
+
+def split_episodes(records: list[dict], lost_label: str) -> tuple[dict[str, list[Episode]], dict[Episode, dict]]:
+    """The episodes vanilla won, split by the row ``lost_label`` (a ``RowKey.label``): ``lost`` (it
+    failed them) and ``kept`` (it won them too); only episodes both rows ran. Also vanilla's records."""
+    rows = closed_loop.group_rows(records)
+    lost_rows = [k for k in rows if k.label == lost_label]
+    if len(lost_rows) != 1:
+        names = sorted({k.label for k in rows})
+        raise JNDPatchError(f"--lost {lost_label!r} names {len(lost_rows)} rows of the records; pass one of {names}")
+    row = lost_rows[0]
+    vanilla_key = closed_loop.vanilla_for(rows, row)
+    if vanilla_key is None:
+        raise JNDPatchError(f"the records have no vanilla row of {row.model} to compare {lost_label} with")
+    vanilla, other = rows[vanilla_key], rows[row]
+    groups: dict[str, list[Episode]] = {"lost": [], "kept": []}
+    for ep, rec in vanilla.records.items():
+        if closed_loop.succeeded(rec) and ep in other.records:
+            groups["kept" if closed_loop.succeeded(other.records[ep]) else "lost"].append(ep)
+    return groups, dict(vanilla.records)
+
+
+def frames_file(frames_dir: Path, ep: Episode) -> Path:
+    return frames_dir / f"{ep[0]}_task{ep[1]}_trial{ep[2]}.safetensors"
+
+
+def replay_vanilla(policy, ep: Episode, record: dict, frames_dir: Path) -> list[ObservationSample] | None:
+    """Vanilla's episode ``ep`` again, every query's observation kept (cached under ``frames_dir``);
+    None when its actions differ from ``record``'s (not the recorded episode)."""
+    from jnd_patch.libero import load_tasks, run_episode
+    from jnd_patch.libero.episode import episode_seed
+
+    path = frames_file(frames_dir, ep)
+    if not path.exists():
+        task = load_tasks(ep[0], [ep[1]])[0]
+        seen: list = []
+        try:
+            result = run_episode(policy, task, ep[2], on_query=seen.append,
+                                 seed=episode_seed(int(record["seed"]), ep[0], ep[1], ep[2]))
+        finally:
+            task.close()
+        tensors = {"frames": np.stack([np.stack(o.images) for o in seen]),
+                   "steps": np.asarray([o.step for o in seen], dtype=np.int64)}
+        if seen[0].proprio is not None:
+            tensors["proprio"] = np.stack([o.proprio for o in seen]).astype(np.float32)
+        frames_dir.mkdir(parents=True, exist_ok=True)
+        save_file(tensors, str(path), metadata={"instruction": seen[0].instruction,
+                                                "actions_sha256": result.actions_sha256})
+    from safetensors import safe_open
+
+    with safe_open(str(path), "numpy") as f:
+        meta = f.metadata()
+    if meta["actions_sha256"] != record["actions_sha256"]:
+        return None
+    t = load_file(str(path))
+    proprio = t.get("proprio")
+    return [ObservationSample(t["frames"][i], meta["instruction"], None if proprio is None else proprio[i],
+                              episode=ep[1] * 1000 + ep[2], step=int(t["steps"][i])) for i in range(len(t["steps"]))]
+
+
+def per_episode(values: list[float], lengths: list[int]) -> list[list[float]]:
+    """A run's per-pair values cut back into episodes (``lengths``: scored pairs of each)."""
+    out, i = [], 0
+    for n in lengths:
+        out.append(values[i:i + n])
+        i += n
+    if i != len(values):
+        raise ValueError(f"{len(values)} pairs do not fill episodes of {sum(lengths)}")
+    return out
+
+
+def gripper_open(vanilla: list[list]) -> list[bool]:
+    """Per scored pair: whether vanilla's chunk commands an open gripper (most of its steps)."""
+    return [bool((ref[..., 6] > GRIPPER_OPEN).float().mean() > 0.5) for refs in vanilla for ref in refs[1:]]
+
+
+def _mean(xs: list[float]) -> str:
+    return f"{statistics.mean(xs):.4f}" if xs else "--"
+
+
+def summary_table(by_group: dict[str, list[Result]], lengths: dict[str, list[int]],
+                  phases: dict[str, list[bool]]) -> str:
+    """Per ranker and group: mean chunk L1, the mean of each episode's worst query, and L1 by phase."""
+    lines = ["| ranker | group | episodes | pairs | chunk L1 | worst query per episode | L1, gripper open | "
+             "L1, gripper closed |", "|---|---|---|---|---|---|---|---|"]
+    rankers = [r.ranker for r in next(iter(by_group.values()))]
+    for ranker in rankers:
+        for group, results in by_group.items():
+            res = next(r for r in results if r.ranker == ranker)
+            l1 = res.metrics["L1"]
+            worst = [max(e) for e in per_episode(l1, lengths[group]) if e]
+            opened = [v for v, o in zip(l1, phases[group], strict=True) if o]
+            closed = [v for v, o in zip(l1, phases[group], strict=True) if not o]
+            lines.append(f"| {ranker} | {group} | {len(lengths[group])} | {len(l1)} | {_mean(l1)} | {_mean(worst)} | "
+                         f"{_mean(opened)} ({len(opened)}) | {_mean(closed)} ({len(closed)}) |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--model", required=True, help="the policy the records rolled out (checkpoints/bc-...)")
+    p.add_argument("--estimator", help="default: MODEL/jnd-estimator.safetensors")
+    p.add_argument("--records", nargs="+", required=True, help="closed-loop grid directories (episodes*.jsonl)")
+    p.add_argument("--lost", required=True, help="the row whose lost episodes to study, e.g. budgeted_0.875_jnd")
+    p.add_argument("--settings", nargs="+", required=True, help="policy:ratio[:key=value] as bench_jnd.py")
+    p.add_argument("--rankers", nargs="+", default=["jnd", "fastv", "random", "vla_cache", "vla_pruner"])
+    p.add_argument("--frames", required=True, help="directory caching the replayed episodes' observations")
+    p.add_argument("--max-episodes", type=int, default=None, help="per group, the first N (default: all)")
+    add_markdown_argument(p)
+    args = p.parse_args(argv)
+    torch.set_num_threads(1)  # the simulator renders on the same core
+    with recorded(args.markdown, f"Lost episodes, open loop on their own states: {Path(args.model).name}",
+                  __file__, argv):
+        _run(args)
+
+
+def _run(args: argparse.Namespace) -> None:
+    from jnd_patch.libero.run import default_loader
+    from jnd_patch.training.train import load_target
+
+    records = closed_loop.load(args.records)
+    groups, vanilla_records = split_episodes([r for r in records if r["model"] == args.model], args.lost)
+    if args.max_episodes is not None:
+        groups = {g: eps[:args.max_episodes] for g, eps in groups.items()}
+    print(f"{args.model}: vanilla won {sum(map(len, groups.values()))} of the episodes both rows ran; "
+          f"{args.lost} lost {len(groups['lost'])} of them and kept {len(groups['kept'])}"
+          + (f" (first {args.max_episodes} per group)" if args.max_episodes is not None else ""))
+    policy = default_loader(args.model, device=torch.device("cpu"), dtype=None, suite=next(iter(vanilla_records))[0])
+    t0 = time.perf_counter()
+    episodes: dict[str, list[list[ObservationSample]]] = {}
+    for group, eps in groups.items():
+        episodes[group] = []
+        for ep in eps:
+            obs = replay_vanilla(policy, ep, vanilla_records[ep], Path(args.frames))
+            if obs is None:
+                print(f"skipped {ep}: the replay's actions differ from the record's "
+                      f"(recorded on {vanilla_records[ep].get('cpu') or 'an unnamed CPU'})")
+            else:
+                episodes[group].append(obs)
+    kept = sum(map(len, episodes.values()))
+    print(f"replay: {time.perf_counter() - t0:.0f} s; {kept} of {sum(map(len, groups.values()))} episodes acted as "
+          "their records, bit for bit (same actions digest), and are scored\n")
+
+    target = load_target(args.model)
+    estimator = jnd_patch.load_estimator(args.estimator or f"{args.model}/jnd-estimator.safetensors").eval()
+    by_group: dict[str, list[Result]] = {}
+    lengths = {g: [len(e) - 1 for e in eps] for g, eps in episodes.items()}
+    phases: dict[str, list[bool]] = {}
+    for group, eps in episodes.items():
+        vanilla = vanilla_responses(target, eps)
+        phases[group] = gripper_open(vanilla)
+        by_group[group] = [run(target, eps, vanilla, parse_setting(s), r, estimator if r == "jnd" else None,
+                               RANDOM_SEEDS if r == "random" else (0,))
+                           for s in args.settings for r in args.rankers]
+    for group, results in by_group.items():
+        print(f"**{group}** ({len(episodes[group])} episodes): deviation from vanilla on its own states "
+              f"(mean ± sd over pairs)\n\n{fidelity_table(results, ['L1', 'grip'])}\n")
+    print("chunk L1 by group: the worst query of each episode (mean over episodes) and the phase vanilla is in "
+          "(pairs in brackets)\n")
+    print(summary_table(by_group, lengths, phases) + "\n")
+    rows = []
+    for group, results in by_group.items():
+        for setting in args.settings:
+            label = parse_setting(setting).label
+            mine = next((r for r in results if r.ranker == "jnd" and r.setting.label == label), None)
+            for other in results:
+                if mine is not None and other.ranker != "jnd" and other.setting.label == label:
+                    rows.append((f"{label}, {group}", paired(mine, other, "L1")))
+    if rows:
+        print("paired on the same pairs: jnd against each proxy (gain > 0 favours jnd; two-sided sign test, "
+              "bootstrap 95 % interval)\n")
+        print(paired_table(rows) + "\n")
+    for group, eps in groups.items():
+        print(f"{group}: " + ", ".join(f"task {t} trial {i}" for _, t, i in eps))
+
+
+if __name__ == "__main__":
+    main()
