@@ -132,19 +132,19 @@ def _mean(xs: list[float]) -> str:
 
 def summary_table(by_group: dict[str, list[Result]], lengths: dict[str, list[int]],
                   phases: dict[str, list[bool]]) -> str:
-    """Per ranker and group: mean chunk L1, the mean of each episode's worst query, and L1 by phase."""
-    lines = ["| ranker | group | episodes | pairs | chunk L1 | worst query per episode | L1, gripper open | "
-             "L1, gripper closed |", "|---|---|---|---|---|---|---|---|"]
-    rankers = [r.ranker for r in next(iter(by_group.values()))]
-    for ranker in rankers:
-        for group, results in by_group.items():
-            res = next(r for r in results if r.ranker == ranker)
+    """Per row (setting and ranker) and group: mean chunk L1, the mean of each episode's worst query,
+    and L1 by phase. Every group holds the same rows in the same order."""
+    lines = ["| setting | ranker | group | episodes | pairs | chunk L1 | worst query per episode | "
+             "L1, gripper open | L1, gripper closed |", "|---|---|---|---|---|---|---|---|---|"]
+    for rows in zip(*by_group.values(), strict=True):
+        for group, res in zip(by_group, rows, strict=True):
             l1 = res.metrics["L1"]
             worst = [max(e) for e in per_episode(l1, lengths[group]) if e]
             opened = [v for v, o in zip(l1, phases[group], strict=True) if o]
             closed = [v for v, o in zip(l1, phases[group], strict=True) if not o]
-            lines.append(f"| {ranker} | {group} | {len(lengths[group])} | {len(l1)} | {_mean(l1)} | {_mean(worst)} | "
-                         f"{_mean(opened)} ({len(opened)}) | {_mean(closed)} ({len(closed)}) |")
+            lines.append(f"| {res.setting.label} | {res.ranker} | {group} | {len(lengths[group])} | {len(l1)} | "
+                         f"{_mean(l1)} | {_mean(worst)} | {_mean(opened)} ({len(opened)}) | "
+                         f"{_mean(closed)} ({len(closed)}) |")
     return "\n".join(lines)
 
 

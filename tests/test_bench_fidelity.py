@@ -413,3 +413,21 @@ def test_the_replay_cache_is_used_only_when_its_actions_match_the_record(lost, t
     obs = lost.replay_vanilla(None, ep, {"actions_sha256": "abc", "seed": 7}, tmp_path)
     assert [o.step for o in obs] == [0, 8] and {o.instruction for o in obs} == {"pick it"}
     assert np.array_equal(obs[1].frames, frames[1]) and np.array_equal(obs[1].proprio, proprio[1])
+
+
+def test_the_summary_has_one_line_per_setting_ranker_and_group(lost, bench):
+    f = bench["fidelity"]
+
+    def res(setting, ranker, l1):
+        return f.Result(f.Setting("budgeted", 0.875, setting), ranker, {"L1": l1})
+
+    joint, split = (), (("per_view_budget", True),)
+    by_group = {"lost": [res(joint, "jnd", [1.0, 3.0, 2.0]), res(split, "jnd", [5.0, 7.0, 6.0])],
+                "kept": [res(joint, "jnd", [0.5]), res(split, "jnd", [0.25])]}
+    text = lost.summary_table(by_group, {"lost": [2, 1], "kept": [1]}, {"lost": [True, False, False], "kept": [True]})
+    rows = text.splitlines()[2:]
+    assert len(rows) == 4
+    # the per-view row is its own line, not the joint row repeated: worst per episode (3 and 2 -> 2.5)
+    assert rows[0].startswith("| budgeted 0.875 | jnd | lost | 2 | 3 | 2.0000 | 2.5000 | 1.0000 (1) | 2.5000 (2) |")
+    assert rows[2].startswith("| budgeted 0.875 per_view_budget=True | jnd | lost | 2 | 3 | 6.0000 | 6.5000 |")
+    assert rows[3].startswith("| budgeted 0.875 per_view_budget=True | jnd | kept | 1 | 1 | 0.2500 |")
