@@ -42,12 +42,11 @@ from fidelity import (
     vanilla_responses,
 )
 from results_page import add_markdown_argument, recorded
-from safetensors.numpy import load_file, save_file
 
 import jnd_patch
 from jnd_patch.errors import JNDPatchError
 from jnd_patch.libero import paired as closed_loop
-from jnd_patch.training.data import ObservationSample
+from jnd_patch.training.data import SHARD_GLOB, ObservationSample, ShardWriter, describe_shards, list_shards, read_shard
 
 Episode = tuple[str, int, int]  # (suite, task id, trial), as the records name one
 
@@ -72,18 +71,19 @@ def split_episodes(records: list[dict], lost_label: str) -> tuple[dict[str, list
     return groups, dict(vanilla.records)
 
 
-def frames_file(frames_dir: Path, ep: Episode) -> Path:
-    return frames_dir / f"{ep[0]}_task{ep[1]}_trial{ep[2]}.safetensors"
+def frames_dir_of(frames_dir: Path, ep: Episode) -> Path:
+    return frames_dir / f"{ep[0]}_task{ep[1]}_trial{ep[2]}"
 
 
 def replay_vanilla(policy, ep: Episode, record: dict, frames_dir: Path) -> list[ObservationSample] | None:
-    """Vanilla's episode ``ep`` again, every query's observation kept (cached under ``frames_dir``);
-    None when its actions differ from ``record``'s (not the recorded episode)."""
+    """Vanilla's episode ``ep`` again, every query's observation kept (observation shards cached
+    under ``frames_dir``, the actions' digest in their description); None when its actions differ
+    from ``record``'s (not the recorded episode)."""
     from jnd_patch.libero import load_tasks, run_episode
     from jnd_patch.libero.episode import episode_seed
 
-    path = frames_file(frames_dir, ep)
-    if not path.exists():
+    out = frames_dir_of(frames_dir, ep)
+    if not any(out.glob(SHARD_GLOB)):
         task = load_tasks(ep[0], [ep[1]])[0]
         seen: list = []
         try:
@@ -91,23 +91,12 @@ def replay_vanilla(policy, ep: Episode, record: dict, frames_dir: Path) -> list[
                                  seed=episode_seed(int(record["seed"]), ep[0], ep[1], ep[2]))
         finally:
             task.close()
-        tensors = {"frames": np.stack([np.stack(o.images) for o in seen]),
-                   "steps": np.asarray([o.step for o in seen], dtype=np.int64)}
-        if seen[0].proprio is not None:
-            tensors["proprio"] = np.stack([o.proprio for o in seen]).astype(np.float32)
-        frames_dir.mkdir(parents=True, exist_ok=True)
-        save_file(tensors, str(path), metadata={"instruction": seen[0].instruction,
-                                                "actions_sha256": result.actions_sha256})
-    from safetensors import safe_open
-
-    with safe_open(str(path), "numpy") as f:
-        meta = f.metadata()
-    if meta["actions_sha256"] != record["actions_sha256"]:
+        with ShardWriter(out, shard_size=len(seen), description={"actions_sha256": result.actions_sha256}) as w:
+            for o in seen:
+                w.add(np.stack(o.images), o.instruction, o.proprio, episode=ep[2], step=o.step)
+    if describe_shards(out)["sources"] != [{"actions_sha256": record["actions_sha256"]}]:
         return None
-    t = load_file(str(path))
-    proprio = t.get("proprio")
-    return [ObservationSample(t["frames"][i], meta["instruction"], None if proprio is None else proprio[i],
-                              episode=ep[1] * 1000 + ep[2], step=int(t["steps"][i])) for i in range(len(t["steps"]))]
+    return [s for path in list_shards(out) for s in read_shard(path)]
 
 
 def per_episode(values: list[float], lengths: list[int]) -> list[list[float]]:

@@ -401,13 +401,14 @@ def test_per_episode_and_phase_cut_pairs_back_into_episodes(lost):
 
 
 def test_the_replay_cache_is_used_only_when_its_actions_match_the_record(lost, tmp_path):
-    from safetensors.numpy import save_file
+    from jnd_patch.training.data import ShardWriter
 
     ep = ("libero_object", 3, 4)
     frames = np.arange(2 * 2 * 224 * 224 * 3, dtype=np.int64).astype(np.uint8).reshape(2, 2, 224, 224, 3)
     proprio = np.array([[0.5] * 8, [0.25] * 8], dtype=np.float32)
-    save_file({"frames": frames, "steps": np.array([0, 8]), "proprio": proprio},
-              str(lost.frames_file(tmp_path, ep)), metadata={"instruction": "pick it", "actions_sha256": "abc"})
+    with ShardWriter(lost.frames_dir_of(tmp_path, ep), description={"actions_sha256": "abc"}) as w:
+        for i, step in enumerate((0, 8)):
+            w.add(frames[i], "pick it", proprio[i], episode=4, step=step)
     # no policy is needed: a cached episode is not rolled out again
     assert lost.replay_vanilla(None, ep, {"actions_sha256": "abd", "seed": 7}, tmp_path) is None
     obs = lost.replay_vanilla(None, ep, {"actions_sha256": "abc", "seed": 7}, tmp_path)
