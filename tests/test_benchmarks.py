@@ -215,28 +215,31 @@ for _ in range(5):
     for step in range(6):  # a decode: every cache one row longer each step, the old one freed
         caches = [torch.cat([c, torch.ones(1024)]) for c in caches]
     counts.append(faults() - before)
-print(sum(counts[3:]))  # the last two rounds: pinned, the heap has settled by then
+print(counts)
 """
 
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
 def test_pinned_allocator_stops_the_refaulting_that_slowed_decode():
     """A decode's growing caches, as glibc is configured: each new cache is a little larger than
-    the last one freed, so it gets a fresh mmap whose every page faults (measured: 407,000
-    faults per 6 steps); pinned, they come from the heap, which settles within three rounds
-    (measured: 0-4,443 faults in rounds 4-5, 91,504 / 29,630 / 10,864 before). Planted bug: make
+    the last one freed, so it gets a fresh mmap whose every page faults (measured: 405,000-414,000
+    faults in every round of 6 steps); pinned, they come from the heap, which settles after the
+    first round (measured: 103,000-130,000 in round 1, then 0 or 1,064 in most rounds, with an
+    occasional round of 38,000-45,000 where the heap grows once more). The median over rounds 2-5
+    is therefore the statistic: an occasional growth round does not move it. Planted bug: make
     ``allocator.pin`` return without calling mallopt, and ``pinned`` faults as ``default``."""
+    import statistics
     import subprocess
 
-    counts = {}
+    medians = {}
     for mode in ("default", "pinned"):
         code = FAULT_PROBE.format(benchmarks=str(BENCHMARKS), mode=mode)
         out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
         out = out.split("\n")
-        counts[mode] = int(out[1])
         assert out[0].startswith("allocator: glibc malloc")
-    pages = 2 * 6 * 64 * 1050 * 1024 * 4 // 4096  # two rounds of the caches' new pages (about)
-    assert counts["default"] > pages // 2 and counts["pinned"] < pages // 20, counts
+        medians[mode] = statistics.median(ast.literal_eval(out[1])[1:])
+    pages = 6 * 64 * 1050 * 1024 * 4 // 4096  # one round of the caches' new pages (about)
+    assert medians["default"] > pages // 2 and medians["pinned"] < pages // 20, medians
 
 
 def test_bench_decode_page(tmp_path):
