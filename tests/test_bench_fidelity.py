@@ -416,6 +416,46 @@ def test_the_replay_cache_is_used_only_when_its_actions_match_the_record(lost, t
     assert np.array_equal(obs[1].frames, frames[1]) and np.array_equal(obs[1].proprio, proprio[1])
 
 
+def test_a_replayed_episode_is_cached_with_its_frames_as_the_model_saw_them(lost, tmp_path, monkeypatch):
+    """The rollout's images need not be C-contiguous (a view of a transposed buffer): the cache
+    must read back the frames the model saw, not their memory order. Planted bug, the first
+    version's: put back ``frames_file`` and ``replay_vanilla`` of ``git show
+    25e0f59^:benchmarks/bench_lost_episodes.py`` (``np.stack`` of the images saved with
+    ``safetensors.numpy.save_file``); the frames read back scrambled and this fails."""
+    import types
+
+    import jnd_patch.libero as libero
+    from jnd_patch.libero.episode import Observation
+
+    ep = ("libero_object", 2, 5)
+    frames = np.random.default_rng(0).integers(0, 256, (3, 2, 224, 224, 3), dtype=np.uint8)
+    seen = []
+
+    def fake_run_episode(policy, task, trial, *, on_query, seed, **_):
+        assert (task.name, trial) == ("task 2", 5)
+        for q in range(3):  # each view a transposed buffer's transpose (rows and columns swapped in memory)
+            images = [np.ascontiguousarray(frames[q, v].transpose(1, 0, 2)).transpose(1, 0, 2) for v in range(2)]
+            on_query(Observation(images, "put it in the basket", np.full(8, q, np.float32), 8 * q))
+            seen.append(images)
+        return types.SimpleNamespace(actions_sha256="d1")
+
+    class FakeTask:
+        name = "task 2"
+
+        def close(self):
+            pass
+
+    monkeypatch.setattr(libero, "run_episode", fake_run_episode)
+    monkeypatch.setattr(libero, "load_tasks", lambda suite, ids: [FakeTask()] if ids == [2] else [])
+    obs = lost.replay_vanilla(None, ep, {"actions_sha256": "d1", "seed": 7}, tmp_path)
+    assert not seen[0][0].flags.c_contiguous  # the case under test really is non-contiguous
+    assert [o.step for o in obs] == [0, 8, 16]
+    for q, o in enumerate(obs):
+        assert np.array_equal(np.asarray(o.frames), frames[q]), f"query {q}: frames differ from the rollout's"
+    # a second call reads the cache (the fake would append again if it rolled out)
+    assert len(lost.replay_vanilla(None, ep, {"actions_sha256": "d1", "seed": 7}, tmp_path)) == 3 and len(seen) == 3
+
+
 def test_the_summary_has_one_line_per_setting_ranker_and_group(lost, bench):
     f = bench["fidelity"]
 
