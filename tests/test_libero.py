@@ -545,11 +545,12 @@ def test_patch_options_pass_through_the_cli(tmp_path):
         Rollout(cfg).load("libero_spatial")
 
 
-def test_real_libero_oft_episode_reads_wrist_camera_and_proprio():
+def test_real_libero_oft_episode_reads_wrist_camera_and_proprio(capsys):
     pytest.importorskip("libero.libero", reason="LIBERO simulator not installed (pip install 'jnd-patch[libero]')")
     from jnd_patch.libero import load_tasks
 
     (task,) = load_tasks("libero_spatial", [0])
+    assert capsys.readouterr().out == ""  # stdout is for results (pages tee it); LIBERO's "[info]" line is not
     policy, seen, raw = load_policy("tiny-oft"), [], []
     env_step = None
     try:

@@ -197,8 +197,9 @@ def test_apply_recognises_bc_models_and_is_exact_at_ratio_zero(cls) -> None:
 @pytest.mark.skipif(not SHIPPED.is_dir(), reason="no shipped checkpoints in this checkout")
 @pytest.mark.parametrize("name", sorted(p.name for p in SHIPPED.glob("*") if (p / "config.json").is_file())
                          if SHIPPED.is_dir() else [])
-def test_shipped_checkpoint_loads_and_patches_exactly(name: str) -> None:
+def test_shipped_checkpoint_loads_and_patches_exactly(name: str, capsys: pytest.CaptureFixture) -> None:
     policy = load_policy(str(SHIPPED / name))
+    assert capsys.readouterr().out == ""  # stdout is for results (pages tee it); the hub mixin's chatter is not
     prov = policy.model.provenance
     assert prov["step"] > 0 and prov["final"]["heldout"] and prov["command"]
     rng = np.random.default_rng(0)

@@ -20,9 +20,11 @@ statistics and the provenance (data, steps, seed, held-out metrics, command).
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import json
 import re
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -209,8 +211,9 @@ def load_bc_policy(path: str | Path, device: str | torch.device = "cpu") -> nn.M
     root = Path(path)
     family, fields = _checked_config(root)
     _check_weights(root, family, fields, _weight_shapes(root))
-    try:
-        model = FAMILIES[family].from_pretrained(root, strict=True)
+    try:  # huggingface_hub prints "Loading weights from local directory": stdout is for results
+        with contextlib.redirect_stdout(sys.stderr):
+            model = FAMILIES[family].from_pretrained(root, strict=True)
     except RuntimeError as exc:  # a tensor the header checks do not cover
         why = " ".join(str(exc).split())  # torch's message spans lines
         raise CheckpointError(f"{root / WEIGHTS} does not fit {root / CONFIG}: {why}; {_RETRAIN}") from exc

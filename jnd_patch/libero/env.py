@@ -6,7 +6,9 @@ when an environment is first needed, with ``MUJOCO_GL=egl`` (off-screen) unless 
 
 from __future__ import annotations
 
+import contextlib
 import os
+import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -116,7 +118,8 @@ def load_tasks(suite: str, task_ids: list[int] | None = None) -> list[LiberoTask
     """The suite's tasks (all, or ``task_ids``), with their instructions and initial states."""
     protocol.suite_spec(suite)
     benchmark, get_libero_path, _ = import_libero()
-    tasks_suite = benchmark.get_benchmark_dict()[suite]()
+    with contextlib.redirect_stdout(sys.stderr):  # LIBERO prints "[info] Applying task order": stdout is for results
+        tasks_suite = benchmark.get_benchmark_dict()[suite]()
     n = tasks_suite.n_tasks
     ids = list(range(n)) if task_ids is None else list(task_ids)
     bad = [i for i in ids if not 0 <= i < n]
