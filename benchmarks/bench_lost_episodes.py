@@ -52,13 +52,16 @@ Episode = tuple[str, int, int]  # (suite, task id, trial), as the records name o
 
 
 def split_episodes(records: list[dict], lost_label: str) -> tuple[dict[str, list[Episode]], dict[Episode, dict]]:
-    """The episodes vanilla won, split by the row ``lost_label`` (a ``RowKey.label``): ``lost`` (it
-    failed them) and ``kept`` (it won them too); only episodes both rows ran. Also vanilla's records."""
+    """The episodes vanilla won, split by the row ``lost_label`` (its name on the paired page, tagged
+    ``label [row_id]`` where a label has several settings): ``lost`` (it failed them) and ``kept``
+    (it won them too); only episodes both rows ran. Also vanilla's records."""
     rows = closed_loop.group_rows(records)
-    lost_rows = [k for k in rows if k.label == lost_label]
-    if len(lost_rows) != 1:
-        names = sorted({k.label for k in rows})
-        raise JNDPatchError(f"--lost {lost_label!r} names {len(lost_rows)} rows of the records; pass one of {names}")
+    names = closed_loop.row_names(rows)
+    lost_rows = [k for k in rows if names[k] == lost_label]
+    if not lost_rows:
+        n = sum(k.label == lost_label for k in rows)  # a label several settings share is tagged on the page
+        raise JNDPatchError(f"--lost {lost_label!r} names {n} rows of the records; pass one of "
+                            f"{sorted(set(names.values()))} (a row's name on the paired page)")
     row = lost_rows[0]
     vanilla_key = closed_loop.vanilla_for(rows, row)
     if vanilla_key is None:

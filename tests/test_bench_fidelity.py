@@ -386,6 +386,14 @@ def test_lost_and_kept_are_the_episodes_vanilla_won_split_by_the_row(lost):
     assert set(vanilla_records) == set(eps)
     with pytest.raises(jnd_patch.JNDPatchError, match="budgeted_0.875_jnd"):  # names the rows there are
         lost.split_episodes(records, "budgeted_0.5_jnd")
+    # a second setting of the same label (another --option): the bare label is ambiguous, and the
+    # error names both rows as the paired page does; the tagged name picks one
+    records += [rec("budgeted", 0.875, "jnd", e, True, row_id="P") for e in eps]
+    with pytest.raises(jnd_patch.JNDPatchError, match=r"names 2 rows.*'budgeted_0.875_jnd \[P\]'"):
+        lost.split_episodes(records, "budgeted_0.875_jnd")
+    assert lost.split_episodes(records, "budgeted_0.875_jnd [R]")[0] == groups
+    assert lost.split_episodes(records, "budgeted_0.875_jnd [P]")[0] == {"lost": [], "kept": [eps[0], eps[1], eps[3],
+                                                                                               eps[4]]}
 
 
 def test_per_episode_and_phase_cut_pairs_back_into_episodes(lost):

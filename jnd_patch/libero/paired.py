@@ -397,8 +397,9 @@ def _model_pairs_lines(rows: dict[RowKey, RowEpisodes], names: dict[RowKey, str]
     return lines
 
 
-def _names(rows: dict[RowKey, RowEpisodes]) -> dict[RowKey, str]:
-    """Row labels, tagged with the row id where one label of a model has several settings."""
+def row_names(rows: dict[RowKey, RowEpisodes]) -> dict[RowKey, str]:
+    """The rows' names on the page: labels, tagged ``label [row_id]`` where one label of a model has
+    several settings."""
     seen: dict[tuple[str, str], int] = defaultdict(int)
     for k in rows:
         seen[(k.model, k.label)] += 1
@@ -435,7 +436,7 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
     """The closed-loop table(s), one per model, and the page's warnings (on the page too; ``warnings``:
     more of them, e.g. missing shard files, put at the top)."""
     rows = group_rows(records)
-    names = _names(rows)
+    names = row_names(rows)
     out: list[str] = ["**Warnings:**", "", *[f"- warning: {w}" for w in warnings], ""] if warnings else []
     all_warnings: list[str] = list(warnings)
     head = ["Row", "Success", "95% CI (Wilson, %)", "Rel. FLOPs (%)", "Achieved ratio (%)", "Latency (ms)",
@@ -551,4 +552,4 @@ if __name__ == "__main__":  # pragma: no cover
 
 __all__ = ["Comparison", "Pairing", "RowEpisodes", "RowKey", "best_proxy", "closed_loop_markdown", "compare", "episode",
            "group_rows", "load", "main", "mcnemar_exact", "newcombe_interval", "pair", "paired_phi", "reading_notes",
-           "row_episodes", "row_key", "smallest_significant_difference", "succeeded", "vanilla_for"]
+           "row_episodes", "row_key", "row_names", "smallest_significant_difference", "succeeded", "vanilla_for"]
