@@ -17,7 +17,8 @@ against every proxy on the same pairs (sign test, bootstrap interval). The state
 benchmark's: this is a diagnosis of a result, never a place to choose a setting.
 
     python benchmarks/bench_lost_episodes.py --model checkpoints/bc-oft-object \\
-        --records docs/results/records/closed-loop-oft --lost budgeted_0.875_jnd --settings budgeted:0.875 \\
+        --records docs/results/records/closed-loop-oft --lost "budgeted_0.875_jnd [cb2c36d4d1]" \\
+        --settings budgeted:0.875 budgeted:0.875:per_view_budget=True \\
         --rankers jnd fastv random vla_cache vla_pruner --frames out/lost-frames \\
         --markdown docs/results/lost-episodes-oft.md
 """
@@ -145,7 +146,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--model", required=True, help="the policy the records rolled out (checkpoints/bc-...)")
     p.add_argument("--estimator", help="default: MODEL/jnd-estimator.safetensors")
     p.add_argument("--records", nargs="+", required=True, help="closed-loop grid directories (episodes*.jsonl)")
-    p.add_argument("--lost", required=True, help="the row whose lost episodes to study, e.g. budgeted_0.875_jnd")
+    p.add_argument("--lost", required=True, help="the row whose lost episodes to study, as the paired page names it "
+                   "(e.g. budgeted_0.875_jnd, or 'budgeted_0.875_jnd [ROW_ID]' where several settings share a label)")
     p.add_argument("--settings", nargs="+", required=True, help="policy:ratio[:key=value] as bench_jnd.py")
     p.add_argument("--rankers", nargs="+", default=["jnd", "fastv", "random", "vla_cache", "vla_pruner"])
     p.add_argument("--frames", required=True, help="directory caching the replayed episodes' observations")
