@@ -39,6 +39,7 @@ run "$KEY_TRIALS" --policy jnd_threshold --ratio "$CAP" --option margin="$MARGIN
 # the diagnosis of jnd's loss at 0.875: the same budget split evenly between the views (jnd keeps
 # under 1 % of its tokens in the agentview otherwise), with random as its control
 run "$KEY_TRIALS" --policy budgeted --ratio 0.875 --ranker jnd random --option per_view_budget=True
+run "$OTHER_TRIALS" --policy budgeted --ratio 0.875 --ranker vla_cache vla_pruner fastv --option per_view_budget=True
 [ "$FAMILY" = openvla ] && run "$KEY_TRIALS" --policy strict_guarded --ratio 0.8 --ranker jnd vla_cache
 # the other rows
 run "$OTHER_TRIALS" --policy budgeted --ratio 0.75 --ranker jnd vla_pruner vla_cache fastv random
