@@ -63,6 +63,9 @@ def split_episodes(records: list[dict], lost_label: str) -> tuple[dict[str, list
         n = sum(k.label == lost_label for k in rows)  # a label several settings share is tagged on the page
         raise JNDPatchError(f"--lost {lost_label!r} names {n} rows of the records; pass one of "
                             f"{sorted(set(names.values()))} (a row's name on the paired page)")
+    if len(lost_rows) > 1:  # row names are per model: records of several models
+        raise JNDPatchError(f"--lost {lost_label!r} names a row of {len(lost_rows)} models "
+                            f"({', '.join(sorted(k.model for k in lost_rows))}); pass --records of one model")
     row = lost_rows[0]
     vanilla_key = closed_loop.vanilla_for(rows, row)
     if vanilla_key is None:

@@ -394,6 +394,12 @@ def test_lost_and_kept_are_the_episodes_vanilla_won_split_by_the_row(lost):
     assert lost.split_episodes(records, "budgeted_0.875_jnd [R]")[0] == groups
     assert lost.split_episodes(records, "budgeted_0.875_jnd [P]")[0] == {"lost": [], "kept": [eps[0], eps[1], eps[3],
                                                                                                eps[4]]}
+    # records of a second model with the same rows: which model's row is meant is refused, not guessed
+    # (the first version took the first match)
+    records += [rec("none", 0.0, "-", e, True, model="m2") for e in eps]
+    records += [rec("budgeted", 0.875, "jnd", e, True, model="m2", row_id=r) for r in "RP" for e in eps]
+    with pytest.raises(jnd_patch.JNDPatchError, match=r"a row of 2 models \(m, m2\); pass --records of one model"):
+        lost.split_episodes(records, "budgeted_0.875_jnd [R]")
 
 
 def test_per_episode_and_phase_cut_pairs_back_into_episodes(lost):
