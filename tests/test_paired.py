@@ -164,6 +164,14 @@ def test_interrupted_duplicates_and_errors():
     assert e.n == 10 and e.successes == 8 and e.duplicates == (EPISODES[2],)
     assert e.records[EPISODES[2]]["time_ns"] == 1  # the newest of the duplicates
     assert paired.row_episodes(recs, V).interrupted == 1
+    # the newest record of an episode interrupted: the episode is out, not the older record of another key
+    # in its place (the first version dropped interrupted records before choosing the newest, so the old
+    # success counted and no duplicate was reported)
+    late = rec("budgeted", 0.875, "jnd", EPISODES[4], True, key_tag="-old-estimator", time_ns=0)
+    cut = rec("budgeted", 0.875, "jnd", EPISODES[4], True, key_tag="-new-estimator", time_ns=5, interrupted=True)
+    e2 = paired.row_episodes([*recs, late, cut], J)
+    assert EPISODES[4] not in e2.records and e2.interrupted == 1 and EPISODES[4] in e2.duplicates
+    assert e2.n == 9
     p = paired.pair(recs, J, V)
     assert p.n == 9 and p.missing_from_b == (EPISODES[3],) and p.missing_from_a == ()
     c = paired.compare(p)

@@ -180,24 +180,22 @@ class RowEpisodes:
 
 
 def row_episodes(records: Iterable[dict[str, Any]], row: RowKey) -> RowEpisodes:
-    """The records of ``row``, one per episode: interrupted ones out, the newest of duplicates in."""
-    kept: dict[Episode, dict[str, Any]] = {}
+    """The records of ``row``, one per episode: the newest of duplicates, left out if it was interrupted
+    (so an older record of another key, e.g. an earlier estimator file, never stands in for it)."""
+    newest: dict[Episode, dict[str, Any]] = {}
     dups: set[Episode] = set()
-    interrupted = 0
     for r in records:
         if row_key(r) != row:
             continue
-        if r.get("interrupted"):
-            interrupted += 1
-            continue
         ep = episode(r)
-        old = kept.get(ep)
+        old = newest.get(ep)
         if old is not None:
             dups.add(ep)
             if r.get("time_ns", 0) < old.get("time_ns", 0):
                 continue
-        kept[ep] = r
-    return RowEpisodes(row, dict(sorted(kept.items())), tuple(sorted(dups)), interrupted)
+        newest[ep] = r
+    kept = {ep: r for ep, r in sorted(newest.items()) if not r.get("interrupted")}
+    return RowEpisodes(row, kept, tuple(sorted(dups)), len(newest) - len(kept))
 
 
 def group_rows(records: Sequence[dict[str, Any]]) -> dict[RowKey, RowEpisodes]:
