@@ -4,6 +4,7 @@ short real episode in the simulator through the rollout script's own code path."
 from __future__ import annotations
 
 import importlib.util
+import itertools
 import json
 import math
 from dataclasses import replace
@@ -214,9 +215,12 @@ def test_records_resume_and_survive_a_torn_line(tmp_path):
     assert got == {"a": 2, "b": 3}  # the newest record wins, whatever file name sorts first
 
 
+_TRIALS = itertools.count()  # every synthetic record its own episode (a row keeps one record per episode)
+
+
 def _record(policy, ratio, ranker, suite, success, latency, rel, achieved=0.0, chunk=1, error=None, task_id=0):
     return {"key": f"{policy}{ratio}{ranker}{suite}{success}{latency}", "model": "tiny", "family": "openvla",
-            "task_id": task_id,
+            "task_id": task_id, "trial": next(_TRIALS),
             "random_weights": True, "policy": policy, "ratio": ratio, "ranker": ranker, "suite": suite,
             "success": success, "error": error, "latency_ms": latency, "flops": [2e12 * r for r in rel],
             "relative_flops": rel, "achieved": [achieved] * len(rel), "chunk": chunk, "timing": "wall_clock",

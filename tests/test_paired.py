@@ -183,7 +183,12 @@ def test_row_numbers_agree_with_tables_summarize():
     recs += row("budgeted", 0.875, "jnd", [1, 1, 0, 1, 0, 1, 1, 1, 1, 1], latency=12.0, rel=0.3, ach=0.8)
     recs[-1]["error"], recs[-1]["success"] = "boom", False
     recs[0]["interrupted"] = True
+    # an older record of another key (an earlier estimator file) for one episode: both pages count the
+    # newest only (tables.summarize counted both before it shared records.newest_per_episode)
+    recs.append(rec("budgeted", 0.875, "jnd", EPISODES[1], False, key_tag="-old-estimator", time_ns=0, rel=0.3,
+                    ach=0.8, latency=12.0))
     rows = paired.group_rows(recs)
+    assert sum(s["episodes"]["libero_spatial"] for s in tables.summarize(recs) if s["policy"] == "budgeted") == 10
     for s in tables.summarize(recs):
         e = rows[RowKey(s["model"], s["policy"], s["ratio"], s["ranker"], s["row_id"])]
         assert (e.successes, e.n) == (s["successes"], sum(s["episodes"].values()))

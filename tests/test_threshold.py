@@ -239,7 +239,7 @@ def test_jnd_threshold_needs_an_estimator(vla):
 def _record(policy, ratio, ranker, achieved):
     return {"key": f"{policy}{ratio}{ranker}{achieved}", "model": "tiny", "family": "openvla",
             "random_weights": True, "policy": policy, "ratio": ratio, "ranker": ranker, "suite": "libero_spatial",
-            "task_id": 0,
+            "task_id": 0, "trial": 0,
             "success": True, "error": None, "latency_ms": [10.0] * len(achieved), "flops": [1e12] * len(achieved),
             "relative_flops": [0.5] * len(achieved), "achieved": achieved, "chunk": 1, "timing": "wall_clock",
             "device": "cpu", "max_steps": None}

@@ -36,7 +36,7 @@ from typing import Any
 
 from .. import pages
 from ..errors import JNDPatchError
-from .records import EPISODE_GLOB, missing_shards, read_records
+from .records import EPISODE_GLOB, Episode, episode, missing_shards, newest_per_episode, read_records
 from .tables import wilson_interval
 
 VANILLA = "none"
@@ -45,7 +45,6 @@ Z95 = 1.96
 TITLE = "LIBERO closed loop: success with paired comparisons"
 SHOW_MISSING = 10  # episodes named per warning line; the count is always complete
 
-Episode = tuple[str, int, int]  # (suite, task_id, trial)
 
 
 # ---- statistics (pure) ----------------------------------------------------------------------
@@ -139,10 +138,6 @@ def row_key(record: dict[str, Any]) -> RowKey:
     return RowKey(record["model"], record["policy"], float(record["ratio"]), record["ranker"], record.get("row_id"))
 
 
-def episode(record: dict[str, Any]) -> Episode:
-    return record["suite"], int(record["task_id"]), int(record["trial"])
-
-
 def succeeded(record: dict[str, Any]) -> bool:
     """An episode with an error is a failure (``run`` already records it so; kept explicit here)."""
     return bool(record["success"]) and record.get("error") is None
@@ -180,22 +175,8 @@ class RowEpisodes:
 
 
 def row_episodes(records: Iterable[dict[str, Any]], row: RowKey) -> RowEpisodes:
-    """The records of ``row``, one per episode: the newest of duplicates, left out if it was interrupted
-    (so an older record of another key, e.g. an earlier estimator file, never stands in for it)."""
-    newest: dict[Episode, dict[str, Any]] = {}
-    dups: set[Episode] = set()
-    for r in records:
-        if row_key(r) != row:
-            continue
-        ep = episode(r)
-        old = newest.get(ep)
-        if old is not None:
-            dups.add(ep)
-            if r.get("time_ns", 0) < old.get("time_ns", 0):
-                continue
-        newest[ep] = r
-    kept = {ep: r for ep, r in sorted(newest.items()) if not r.get("interrupted")}
-    return RowEpisodes(row, kept, tuple(sorted(dups)), len(newest) - len(kept))
+    """The records of ``row``, one per episode (``records.newest_per_episode``)."""
+    return RowEpisodes(row, *newest_per_episode([r for r in records if row_key(r) == row]))
 
 
 def group_rows(records: Sequence[dict[str, Any]]) -> dict[RowKey, RowEpisodes]:

@@ -96,6 +96,32 @@ def episode_key(*, model: str, suite: str, task_id: int, trial: int, policy: str
     return f"{model}|{suite}|{task_id}|{trial}|{policy}|{ratio:g}|{ranker}|{fingerprint_id(fingerprint)}"
 
 
+Episode = tuple[str, int, int]  # (suite, task_id, trial): what pairs rows in a closed-loop comparison
+
+
+def episode(record: dict[str, Any]) -> Episode:
+    return record["suite"], int(record["task_id"]), int(record["trial"])
+
+
+def newest_per_episode(records: list[dict[str, Any]]) -> tuple[dict[Episode, dict[str, Any]], tuple[Episode, ...], int]:
+    """One row's records, one per episode: ``(kept, duplicates, interrupted)``. Of several records of
+    an episode (several keys: e.g. an estimator retrained in place) the newest is chosen first and left
+    out if it was interrupted, so an older record never stands in for an interrupted rerun; ``kept`` is
+    in episode order, ``interrupted`` counts the episodes left out."""
+    newest: dict[Episode, dict[str, Any]] = {}
+    dups: set[Episode] = set()
+    for r in records:
+        ep = episode(r)
+        old = newest.get(ep)
+        if old is not None:
+            dups.add(ep)
+            if r.get("time_ns", 0) < old.get("time_ns", 0):
+                continue
+        newest[ep] = r
+    kept = {ep: r for ep, r in sorted(newest.items()) if not r.get("interrupted")}
+    return kept, tuple(sorted(dups)), len(newest) - len(kept)
+
+
 def append_record(path: Path, record: dict[str, Any]) -> None:
     """Append one line (stamped with ``time_ns`` unless it has one) and make it durable before the
     next episode starts.

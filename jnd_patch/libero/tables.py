@@ -25,7 +25,7 @@ from typing import Any
 
 from . import protocol
 from .metrics import TIMING_NAMES
-from .records import read_records
+from .records import episode, newest_per_episode, read_records
 
 BASELINE_RANKER = "vla_cache"
 TINY_WARNING = (
@@ -73,7 +73,8 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
         groups[(r["model"], r["policy"], float(r["ratio"]), r["ranker"], r.get("row_id"))].append(r)
     rows = []
     for (model, policy, ratio, ranker, row_id), group in groups.items():
-        recs = [r for r in group if not r.get("interrupted")]
+        kept, _, interrupted = newest_per_episode(group)  # the paired page's choice, so both count alike
+        recs = [r for r in group if kept.get(episode(r)) is r]  # in record order, as the sums always ran
         success = {}
         for suite in _suites(recs):
             s = [bool(r["success"]) for r in recs if r["suite"] == suite]
@@ -91,7 +92,7 @@ def summarize(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
             "accuracy": _mean(list(success.values())),
             "successes": wins, "ci95": wilson_interval(wins, len(recs)),
             "errors": sum(r["error"] is not None for r in recs),
-            "interrupted": len(group) - len(recs),
+            "interrupted": interrupted,
             "queries": len(latency),
             "tflops": _mean([v for r in recs for v in r["flops"]]) / 1e12,
             "relative_flops": _mean([v for r in recs for v in r["relative_flops"]]),
