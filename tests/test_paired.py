@@ -317,6 +317,33 @@ def test_models_are_compared_episode_by_episode_on_the_settings_both_ran():
     assert "## Models against each other" not in paired.closed_loop_markdown(old + old_j)[0]  # one model: no table
 
 
+def test_models_pair_rows_by_their_patch_options():
+    # both models ran jnd with two option sets; the row ids differ between models (weights digests), so
+    # the rows pair by options (the first version paired by row id only: the rows were left out without
+    # a word, and a model with one option set paired all of the other's rows with it)
+    def opts(recs, **options):
+        for r in recs:
+            r["setting"]["options"] = {k: str(v) for k, v in options.items()}
+        return recs
+
+    recs = row("none", 0, "-", [1] * 10) + row("none", 0, "-", [1] * 10, model="n", base_id="N")
+    recs += row("budgeted", 0.875, "jnd", [1] * 10, row_id="P")
+    recs += opts(row("budgeted", 0.875, "jnd", [0] * 10, row_id="Q"), per_view_budget=True)
+    recs += row("budgeted", 0.875, "jnd", [1] * 5 + [0] * 5, model="n", base_id="N", row_id="S")
+    recs += opts(row("budgeted", 0.875, "jnd", [0] * 5 + [1] * 5, model="n", base_id="N", row_id="T"),
+                 per_view_budget=True)
+    recs += opts(row("budgeted", 0.875, "random", [1] * 10, model="n", base_id="N", row_id="U"), fast=1)
+    recs += row("budgeted", 0.875, "random", [1] * 10, row_id="V")
+    text, warns = paired.closed_loop_markdown(recs)
+    table = text.split("## Models against each other", 1)[1]
+    got = {ln.split("|")[1].strip(): [c.strip() for c in ln.strip("|").split("|")] for ln in table.splitlines()
+           if ln.startswith("| budgeted")}
+    assert got["budgeted_0.875_jnd [S]"][3:5] == ["5/10", "10/10"]  # against m's row without options
+    assert got["budgeted_0.875_jnd [T]"][3:5] == ["5/10", "0/10"]  # against m's per-view row
+    assert "budgeted_0.875_random" not in got
+    assert any("n: budgeted_0.875_random not compared with m" in w for w in warns)
+
+
 def test_page_does_not_depend_on_record_order():
     recs = page_records()
     first, _ = paired.closed_loop_markdown(recs)

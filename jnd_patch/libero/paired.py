@@ -358,16 +358,21 @@ def _every_proxy_lines(rows: dict[RowKey, RowEpisodes], names: dict[RowKey, str]
 def _model_pairs_lines(rows: dict[RowKey, RowEpisodes], names: dict[RowKey, str], warns: list[str]) -> list[str]:
     """One table line per setting label that two models both ran (the later-named model against the
     earlier): a policy against its fine-tuned successor, episode by episode (e.g. vanilla of a DAgger
-    round against the policy it started from). A label one model ran with several settings pairs by
-    row id. Episodes only one model ran go to ``warns``."""
+    round against the policy it started from). Rows pair by label and patch options (row ids differ
+    between checkpoints: they hold the weights' digest), then by row id where that leaves several.
+    Episodes only one model ran, and a label ran with other options only, go to ``warns``."""
     models = sorted({k.model for k in rows})
     lines = []
     for i, first in enumerate(models):
         for second in models[i + 1:]:
             for k in sorted((k for k in rows if k.model == second), key=_sort_key):
-                same = [o for o in rows if o.model == first and o.label == k.label]
-                if len(same) > 1:  # one label run with several settings: only the same row id matches
+                label = [o for o in rows if o.model == first and o.label == k.label]
+                same = [o for o in label if rows[o].options == rows[k].options]
+                if len(same) > 1:  # several settings with these options (e.g. seeds): the same row id
                     same = [o for o in same if o.row_id == k.row_id]
+                if label and not same:
+                    warns.append(f"{second}: {names[k]} not compared with {first}: {first} ran {k.label} with "
+                                 f"other patch options or settings only")
                 for o in same[:1]:
                     name, other = f"{second}: {names[k]}", f"{first}: {names[o]}"
                     cells = _comparison_cells(_compare_rows(rows[k], rows[o], name, other, warns, []))
