@@ -9,6 +9,7 @@ import json
 import math
 from dataclasses import replace
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -198,8 +199,25 @@ def test_shards_partition_the_pairs():
     for bad in ("4/4", "x", "1/0"):
         with pytest.raises(JNDPatchError, match="--shard"):
             records.parse_shard(bad)
-    owners = [[i for i in range(50) if records.owns(i, (s, 3))] for s in range(3)]
-    assert sorted(sum(owners, [])) == list(range(50)) and all(owners)
+    eps = [(task, trial) for task in range(10) for trial in range(7)]
+    owners = [[e for e in eps if records.owns(e, (s, 3))] for s in range(3)]
+    assert sorted(sum(owners, [])) == eps and all(20 <= len(o) <= 27 for o in owners)
+    for task in range(10):  # within a task the shards' shares differ by one episode at most
+        shares = [sum(e[0] == task for e in o) for o in owners]
+        assert max(shares) - min(shares) <= 1
+    # a run's shard is the episode's, not its position in the run's list: 5 trials and then 10, or tasks
+    # 5-9 alone, never move an episode to the other shard, and each run's shards split its episodes
+    # (the first version numbered the list: with 5 trials task 1 trial 1 went to shard 0, with 10 to 1)
+    from jnd_patch.libero.run import shard_episodes
+
+    tasks = [SimpleNamespace(task_id=i) for i in range(10)]
+    owner = {}
+    for trials, ids in ((5, range(10)), (10, range(10)), (10, range(5, 10)), (3, [3, 4])):
+        run = [[(t.task_id, trial) for t, trial in shard_episodes([tasks[i] for i in ids], trials, (s, 2))]
+               for s in range(2)]
+        assert sorted(run[0] + run[1]) == [(i, trial) for i in ids for trial in range(trials)]
+        for s, mine in enumerate(run):
+            assert all(owner.setdefault(e, s) == s for e in mine)
 
 
 def test_records_resume_and_survive_a_torn_line(tmp_path):

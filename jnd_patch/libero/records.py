@@ -41,9 +41,12 @@ def parse_shard(text: str | None, env: dict[str, str] | None = None) -> tuple[in
     return i, n
 
 
-def owns(index: int, shard: tuple[int, int]) -> bool:
-    """Round-robin assignment of the ``index``-th (suite, task, trial) pair to a shard."""
-    return index % shard[1] == shard[0]
+def owns(ids: tuple[int, ...], shard: tuple[int, int]) -> bool:
+    """Whether ``shard`` runs the episode named by ``ids`` (task id, trial[, draw]): by the ids, not by a
+    position in the run's list, so that more --trials or other --task-ids never move an episode to
+    another shard (two shards started with different lists then still split the episodes); each task's
+    trials alternate between shards, so a shard gets its share within one episode per task."""
+    return sum(ids) % shard[1] == shard[0]
 
 
 def shard_file(out_dir: Path, shard: tuple[int, int]) -> Path:

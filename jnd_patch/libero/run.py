@@ -68,6 +68,11 @@ class _StopRun(Exception):
     """A second Ctrl-C: stop after what is recorded."""
 
 
+def shard_episodes(tasks: list, trials: int, shard: tuple[int, int]) -> list[tuple[Any, int]]:
+    """The (task, trial) pairs of ``tasks`` x ``range(trials)`` that ``shard`` runs (``records.owns``)."""
+    return [(t, trial) for t in tasks for trial in range(trials) if owns((t.task_id, trial), shard)]
+
+
 class Rollout:
     """One run of the driver (see :func:`run_rollouts`)."""
 
@@ -172,8 +177,7 @@ class Rollout:
                     raise JNDPatchError(f"--trials {cfg.trials}: {s} task {t.task_id} has only {t.num_trials} "
                                         "initial states")
         done = {r["key"]: r for r in read_records(self.out)}
-        pairs = [(t, trial) for s in cfg.suites for t in tasks[s] for trial in range(cfg.trials)]
-        mine = [p for i, p in enumerate(pairs) if owns(i, cfg.shard)]
+        mine = shard_episodes([t for s in cfg.suites for t in tasks[s]], cfg.trials, cfg.shard)
         todo = [(t, trial, s) for t, trial in mine for s in cfg.settings() if self._needed(done, t, trial, s)]
         self._say(f"{len(todo)} episode(s) to run in shard {cfg.shard[0]}/{cfg.shard[1]} "
                   f"({len(mine) * len(cfg.settings()) - len(todo)} already recorded in {self.out}); "

@@ -92,7 +92,7 @@ def collect_takeovers(policy, tasks: Sequence, trials: int, draws: int, out: str
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
     jobs = [(task, t, d) for task in tasks for t in range(trials) for d in range(draws)]
-    jobs = [job for n, job in enumerate(jobs) if owns(n, shard)]
+    jobs = [(task, t, d) for task, t, d in jobs if owns((task.task_id, t, d), shard)]
     summary = {"shard": "/".join(map(str, shard)), "episodes": 0, "recorded": 0, "policy_succeeded": 0,
                "expert_failed": 0, "skipped": 0, "steps": 0, "seconds": 0.0, "phases": {}}
     t0 = time.perf_counter()
@@ -135,7 +135,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--trials", type=int, default=5, help="training-demo initial states per task")
     p.add_argument("--draws", type=int, default=1, help="takeover steps drawn per initial state")
     p.add_argument("--max-takeover", type=int, default=160, help="latest takeover control step")
-    p.add_argument("--shard", default="0/1", help="i/n: this process records every n-th episode from the i-th")
+    p.add_argument("--shard", default="0/1",
+                   help="i/n: this process records the episodes whose task id + trial + draw is i mod n")
     p.add_argument("--out", required=True, help="directory for the <task>_demo.hdf5 files")
     p.add_argument("--no-progress", action="store_true")
     args = p.parse_args(argv)
