@@ -220,6 +220,26 @@ def test_shards_partition_the_pairs():
             assert all(owner.setdefault(e, s) == s for e in mine)
 
 
+def test_a_sharded_checkpoint_retrained_in_place_gets_a_new_weights_digest(tmp_path):
+    """The index of a sharded checkpoint is the same after the same architecture is retrained; the
+    digest covers the shards it names (the first version hashed the index alone, so a retrained
+    sharded policy resumed the old one's records)."""
+    index = {"metadata": {"total_size": 8}, "weight_map": {"a": "model-1.safetensors", "b": "model-2.safetensors"}}
+    (tmp_path / records.SHARD_INDEX).write_text(json.dumps(index))
+    (tmp_path / "model-1.safetensors").write_bytes(b"1234")
+    (tmp_path / "model-2.safetensors").write_bytes(b"5678")
+    before = records.weights_digest(str(tmp_path))
+    (tmp_path / "model-2.safetensors").write_bytes(b"5679")  # retrained: same names and sizes
+    assert records.weights_digest(str(tmp_path)) not in (None, before)
+    assert records.weights_digest(str(tmp_path / "absent")) is None and records.weights_digest("org/hub-id") is None
+    (tmp_path / "model-2.safetensors").unlink()
+    with pytest.raises(JNDPatchError, match="cannot read .*model-2.safetensors"):
+        records.weights_digest(str(tmp_path))
+    (tmp_path / records.SHARD_INDEX).write_text("[]")
+    with pytest.raises(JNDPatchError, match="not a safetensors shard index"):
+        records.weights_digest(str(tmp_path))
+
+
 def test_records_resume_and_survive_a_torn_line(tmp_path):
     path = records.shard_file(tmp_path, (0, 2))
     records.append_record(path, {"key": "a", "v": 1})

@@ -75,17 +75,26 @@ def file_digest(path: str | Path) -> str:
                             "checkpoint") from exc
 
 
-WEIGHT_FILES = ("model.safetensors", "model.safetensors.index.json")  # single file, or the shards' index
+SHARD_INDEX = "model.safetensors.index.json"
 
 
 def weights_digest(model: str) -> str | None:
     """Short sha256 of a local checkpoint directory's weights, so that a policy retrained in place runs
-    new episodes instead of resuming the old one's; a sharded checkpoint's index file stands for its
-    shards. None for a hub id or a stand-in (``tiny``): their names already say what runs."""
+    new episodes instead of resuming the old one's: ``model.safetensors``, or a sharded checkpoint's
+    index with every shard it names (the index alone stays the same when the same architecture is
+    retrained). None for a hub id or a stand-in (``tiny``): their names already say what runs."""
     path = Path(model).expanduser()
-    if not path.is_dir():
+    if (path / "model.safetensors").is_file():
+        return file_digest(path / "model.safetensors")
+    if not (path / SHARD_INDEX).is_file():
         return None
-    return next((file_digest(path / name) for name in WEIGHT_FILES if (path / name).is_file()), None)
+    try:
+        shards = sorted(set(json.loads((path / SHARD_INDEX).read_text())["weight_map"].values()))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise JNDPatchError(f"{path / SHARD_INDEX}: not a safetensors shard index ({exc}); repair or remove "
+                            "it") from exc
+    parts = [file_digest(path / SHARD_INDEX), *(file_digest(path / name) for name in shards)]
+    return hashlib.sha256(" ".join(parts).encode()).hexdigest()[:16]
 
 
 def fingerprint_id(fingerprint: dict[str, Any]) -> str:
