@@ -593,6 +593,10 @@ def test_real_libero_oft_episode_reads_wrist_camera_and_proprio(capsys):
 
     (task,) = load_tasks("libero_spatial", [0])
     assert capsys.readouterr().out == ""  # stdout is for results (pages tee it); LIBERO's "[info]" line is not
+    with pytest.raises(JNDPatchError, match=r"task\(s\) \[0\] more than once"):  # else run twice
+        load_tasks("libero_spatial", [0, 1, 0])
+    with pytest.raises(JNDPatchError, match=r"task id\(s\) \[10\] do not exist"):
+        load_tasks("libero_spatial", [10])
     policy, seen, raw = load_policy("tiny-oft"), [], []
     env_step = None
     try:

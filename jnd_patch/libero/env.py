@@ -125,6 +125,9 @@ def load_tasks(suite: str, task_ids: list[int] | None = None) -> list[LiberoTask
     bad = [i for i in ids if not 0 <= i < n]
     if bad:
         raise JNDPatchError(f"{suite} has tasks 0..{n - 1}; task id(s) {bad} do not exist")
+    twice = sorted({i for i in ids if ids.count(i) > 1})
+    if twice:  # each would run its episodes twice
+        raise JNDPatchError(f"--task-ids names task(s) {twice} more than once; name each task once")
     out = []
     for i in ids:
         task = tasks_suite.get_task(i)
