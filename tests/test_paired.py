@@ -344,6 +344,15 @@ def test_models_pair_rows_by_their_patch_options():
     assert any("n: budgeted_0.875_random not compared with m" in w for w in warns)
 
 
+def test_rows_from_several_cpu_models_are_warned_about():
+    recs = page_records()
+    assert not any("CPU models" in w for w in paired.closed_loop_markdown(recs)[1])  # no cpu named: no warning
+    for i, r in enumerate(recs):
+        r["cpu"] = "Xeon" if i % 3 else "EPYC"
+    text, warns = paired.closed_loop_markdown(recs)
+    assert any("records of 2 CPU models (EPYC, Xeon)" in w for w in warns) and "2 CPU models" in text
+
+
 def test_page_does_not_depend_on_record_order():
     recs = page_records()
     first, _ = paired.closed_loop_markdown(recs)

@@ -457,6 +457,10 @@ def closed_loop_markdown(records: Sequence[dict[str, Any]], warnings: Sequence[s
                      *_comparison_cells(vs_vanilla), names[proxy] if proxy else "--", *_comparison_cells(vs_proxy)]
             lines.append("| " + " | ".join(cells) + " |")
         every = _every_proxy_lines(mrows, names, warns)
+        cpus = sorted({r["cpu"] for e in mrows.values() for r in e.records.values() if r.get("cpu")})
+        if len(cpus) > 1:
+            warns.append(f"records of {len(cpus)} CPU models ({', '.join(cpus)}): an episode is bit-identical on "
+                         "one CPU model only, so rows paired across them are two samples, not one")
         warns = list(dict.fromkeys(warns))  # the best proxy's pairing is warned about once
         out += [f"## {model}", ""]
         if warns:
