@@ -310,6 +310,20 @@ def test_tables_in_the_papers_layout(tmp_path):
                            "vla_cache", "random"]
 
 
+def test_one_spelling_per_model_and_estimator_path(tmp_path):
+    """The records' keys name the model by its path: spellings of one path are one model (else its rows
+    from two command lines never pair)."""
+    keys = set()
+    for model, est in (("./checkpoints/x/", "checkpoints/x//e.safetensors"),
+                       ("checkpoints/x", "./checkpoints/x/e.safetensors")):
+        cfg = RolloutConfig(model=model, estimator=est, out=tmp_path)
+        assert (cfg.model, cfg.estimator) == ("checkpoints/x", "checkpoints/x/e.safetensors")
+        keys.add(records.episode_key(model=cfg.model, suite="libero_object", task_id=0, trial=0, policy="none",
+                                     ratio=0.0, ranker="-", fingerprint={"estimator": cfg.estimator}))
+    assert len(keys) == 1
+    assert RolloutConfig(model="openvla/openvla-7b-finetuned-{suite}").model == "openvla/openvla-7b-finetuned-{suite}"
+
+
 # ---- refusals ---------------------------------------------------------------------------------
 def test_refusals_before_anything_is_loaded(capsys):
     with pytest.raises(JNDPatchError, match="needs an Action-JND estimator.*--estimator"):

@@ -7,6 +7,7 @@
 from __future__ import annotations
 
 import ast
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -86,8 +87,8 @@ class RolloutConfig:
     max_steps: int | None = field(default=None, metadata=flag(type=int, help="cut episodes at this many policy steps"))
     out: Path = field(default=Path("out/libero"), metadata=flag(type=Path, help="directory for records and tables"))
     shard: tuple[int, int] = field(default=(0, 1), metadata=flag(
-        default=None, convert=parse_shard, help="i/n: run every n-th (task, trial) pair from i "
-        "(default under accelerate launch: its rank and world size)"))
+        default=None, convert=parse_shard, help="i/n: run the (task, trial) pairs whose task id + trial is i "
+        "mod n (default under accelerate launch: its rank and world size)"))
     save_frames: Path | None = field(default=None, metadata=flag(
         type=Path, help="write per-step overlays, one GIF and one heatmap sheet per episode"))
     save_every: int = field(default=1, metadata=flag(
@@ -101,6 +102,13 @@ class RolloutConfig:
     options: dict[str, Any] = field(default_factory=dict, metadata=flag(
         "--option", action="append", default=[], metavar="KEY=VALUE", convert=lambda items: parse_options(items),
         help="more jnd_patch.apply options, e.g. --option k_stable=150 --option compress_views=(0,)"))
+
+    def __post_init__(self) -> None:
+        # one spelling per path: the records' keys and the tables name the model and estimator by it, so
+        # "./checkpoints/x/" and "checkpoints/x" must not be two models whose rows never pair
+        self.model = os.path.normpath(self.model)
+        if self.estimator is not None:
+            self.estimator = os.path.normpath(self.estimator)
 
     def settings(self) -> list[Setting]:
         out = [Setting(VANILLA, 0.0, "-")] if VANILLA in self.policies else []
