@@ -108,6 +108,25 @@ def _state_step(path: Path) -> int:
         return int(json.loads(f.metadata()[STATE_KEY])["step"])
 
 
+def test_a_resumed_optimizer_keeps_the_hyperparameters_it_was_built_with(tmp_path):
+    """A resume with another --lr / --weight-decay trains with them (the docs: a flag given overrides);
+    the moments come from the file. torch's load_state_dict alone takes the saved groups: the first
+    version resumed a 3e-4 run at 3e-4 when asked for 1e-4, and recorded 1e-4 in the provenance."""
+    import torch
+
+    from jnd_patch.training.runtime import TrainingState, load_training_state, save_training_state
+
+    w = torch.nn.Parameter(torch.ones(3))
+    opt = torch.optim.AdamW([w], lr=3e-4, weight_decay=0.01)
+    w.sum().backward()
+    opt.step()
+    save_training_state(tmp_path / "optim.safetensors", opt, TrainingState(step=1, rng=None, extra={}))
+    again = torch.optim.AdamW([w], lr=1e-4, weight_decay=0.1)
+    load_training_state(tmp_path / "optim.safetensors", again)
+    assert (again.param_groups[0]["lr"], again.param_groups[0]["weight_decay"]) == (1e-4, 0.1)
+    assert torch.equal(again.state[w]["exp_avg"], opt.state[w]["exp_avg"])
+
+
 @pytest.mark.parametrize("scenario", ["after-first-checkpoint", "mid-save-staged", "mid-save-replacing",
                                       "first-save-staged"])
 def test_estimator_killed_then_resumed_ends_bit_identical(shards, estimator_reference, tmp_path, scenario):  # noqa: F811

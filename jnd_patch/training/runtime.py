@@ -123,7 +123,9 @@ def save_training_state(path: str | os.PathLike, opt: torch.optim.Optimizer, sta
 
 
 def load_training_state(path: str | os.PathLike, opt: torch.optim.Optimizer) -> TrainingState | None:
-    """Load the optimizer state of :func:`save_training_state` into ``opt``; the rest (None: an older file)."""
+    """Load the optimizer state of :func:`save_training_state` into ``opt``; the rest (None: an older file).
+    ``opt``'s hyperparameters as the caller built it (lr, weight decay, ...) are kept: torch would take
+    the saved ones, so a resume with another ``--lr`` trained on at the old one."""
     with safe_open(os.fspath(path), framework="pt") as f:
         meta = f.metadata() or {}
         if meta.get(OPTIM_FORMAT_KEY) != OPTIM_FORMAT:
@@ -139,7 +141,10 @@ def load_training_state(path: str | os.PathLike, opt: torch.optim.Optimizer) -> 
     for key, v in json.loads(meta["scalars"]).items():
         pid, name = key.split(".", 1)
         state.setdefault(int(pid), {})[name] = v
+    wanted = [{k: v for k, v in g.items() if k != "params"} for g in opt.param_groups]
     opt.load_state_dict({"state": state, "param_groups": json.loads(meta["param_groups"])})
+    for group, hyper in zip(opt.param_groups, wanted, strict=True):
+        group.update(hyper)
     if STATE_KEY not in meta:
         return None
     saved = json.loads(meta[STATE_KEY])
