@@ -338,13 +338,21 @@ def test_collect_starts_from_the_policys_own_training_or_heldout_demo_states(tmp
     assert len(rows) == len(train_rows) == 12 * len(split["train"])
     np.testing.assert_allclose(np.sort(np.stack([r.proprio for r in rows]), 0), np.sort(cache.proprio[train_rows], 0),
                                rtol=1e-6)
-    # the estimator's data: that training split less one validation demo per task, held-out demos in neither
+    # the estimator's data: that training split less one validation demo per task, held-out demos in neither;
+    # the validation demo is the last, never the start of a train-demos rollout (the first version set the
+    # first apart, the state trial 0 of every estimator rollout started from)
     from jnd_patch.training import demo_shards
 
     est = demo_shards.estimator_split(tmp_path / "policy", root, 1)
     train_by_file = by_file(split["train"])
-    assert est["validation"] == {k: v[:1] for k, v in train_by_file.items()}
-    assert est["train"] == {k: v[1:] for k, v in train_by_file.items()}
+    assert est["validation"] == {k: v[-1:] for k, v in train_by_file.items()}
+    assert est["train"] == {k: v[:-1] for k, v in train_by_file.items()}
+    trials = min(len(v) for v in est["train"].values())
+    for t, (task, name) in enumerate(zip(demo_state_tasks(tasks, tmp_path / "policy", root, heldout=False,
+                                                          trials=trials), names, strict=True)):
+        (val,) = est["validation"][f"{name}_demo.hdf5"]
+        val_state = _fake_result(val, seed=100 * t)["data"]["init_state"]
+        assert not any(np.array_equal(start, val_state) for start in task.init_states)
     with pytest.raises(jnd_patch.JNDPatchError, match="smaller --validation-per-task"):
         demo_shards.estimator_split(tmp_path / "policy", root, 4)
     assert demo_shards.main(["--policy", str(tmp_path / "policy"), "--demos", str(root), "--out",

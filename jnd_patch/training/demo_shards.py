@@ -1,9 +1,11 @@
 """A policy's own demonstrations as estimator data: ``python -m jnd_patch.training.demo_shards``.
 
 The estimator of a ``policy_train`` checkpoint trains on the expert frames the policy trained on,
-never on the demonstrations it held out (the benchmarks' test set). The first
+never on the demonstrations it held out (the benchmarks' test set). The last
 ``--validation-per-task`` training demonstrations of each task file are set apart as the
-validation set that picks the estimator's settings (``benchmarks/bench_jnd.py --demo-ids``).
+validation set that picks the estimator's settings (``benchmarks/bench_jnd.py --demo-ids``): the
+last, because rollouts and takeovers from ``--init-states train-demos`` start from the first ones,
+and a validation demonstration must not be a rollout's start.
 
     python -m jnd_patch.training.demo_shards --policy checkpoints/NAME --demos DEMOS --views 2 \
         --every 2 --out data/NAME-demos
@@ -25,8 +27,9 @@ from .data import convert_libero_hdf5
 
 
 def estimator_split(policy_dir: str | Path, demos: str | Path, validation_per_task: int) -> dict[str, dict]:
-    """``{"train": file -> demos, "validation": file -> demos}``: the policy's training split, the first
-    ``validation_per_task`` demos of each file set apart; its held-out demos in neither."""
+    """``{"train": file -> demos, "validation": file -> demos}``: the policy's training split, the last
+    ``validation_per_task`` demos of each file set apart (rollouts from ``train-demos`` start from the
+    first); its held-out demos in neither."""
     if validation_per_task < 0:
         raise JNDPatchError(f"--validation-per-task must be >= 0, got {validation_per_task}")
     train = by_file(policy_split(policy_dir, demos)["train"])
@@ -34,8 +37,8 @@ def estimator_split(policy_dir: str | Path, demos: str | Path, validation_per_ta
     if short:
         raise JNDPatchError(f"{short} keep no training demos after {validation_per_task} validation demo(s): "
                             "pass a smaller --validation-per-task")
-    return {"train": {k: v[validation_per_task:] for k, v in train.items()},
-            "validation": {k: v[:validation_per_task] for k, v in train.items()}}
+    cut = {k: len(v) - validation_per_task for k, v in train.items()}
+    return {"train": {k: v[:cut[k]] for k, v in train.items()}, "validation": {k: v[cut[k]:] for k, v in train.items()}}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
