@@ -67,6 +67,17 @@ def test_fit_estimator_refuses_what_does_not_fit(estimator, views, message):
         fit_estimator(estimator, TWO_VIEWS, views, 64, torch.device("cpu"))
 
 
+def test_fit_estimator_refuses_views_left_untrained():
+    """An estimator trained with --views 0 keeps view 1 at its random initial weights (the first version
+    scored the wrist view with them, without a word)."""
+    cpu = torch.device("cpu")
+    half = _estimator(2, training={"views_trained": [0]})
+    with pytest.raises(JNDPatchError, match=r"trained on view\(s\) \[0\] only.*view\(s\) \[1\].*compress_views=\(0,\)"):
+        fit_estimator(half, TWO_VIEWS, None, 64, cpu)
+    assert fit_estimator(half, TWO_VIEWS, (0,), 64, cpu).views[0] is half.views[0]
+    assert fit_estimator(_estimator(2, training={"views_trained": [0, 1]}), TWO_VIEWS, None, 64, cpu) is not None
+
+
 def test_fit_estimator_refuses_nan_weights():
     est = _estimator(2)
     with torch.no_grad():

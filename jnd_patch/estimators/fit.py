@@ -26,6 +26,13 @@ def fit_estimator(estimator: Any, layout: VisualLayout, compress_views: tuple[in
         raise JNDPatchError(f"estimator must be a jnd_patch.JNDEstimator (from jnd_patch.load_estimator), got "
                             f"{type(estimator).__name__}")
     views, n_views = compress_views, layout.views
+    trained = (estimator.config.training or {}).get("views_trained")
+    if trained is not None and estimator.config.views == n_views:  # a view trained with --views left out
+        untrained = sorted(set(range(n_views) if views is None else views) - set(trained))
+        if untrained:
+            raise JNDPatchError(f"the estimator was trained on view(s) {sorted(trained)} only (--views); view(s) "
+                                f"{untrained} keep their random initial weights. Pass compress_views="
+                                f"{tuple(sorted(trained))} or train those views too")
     if views is not None and len(views) < n_views and estimator.config.views == n_views and max(views) < n_views:
         estimator = estimator.select_views(views)
     bad = [name for name, p in estimator.named_parameters() if not bool(torch.isfinite(p).all())]
