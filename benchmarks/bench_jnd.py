@@ -29,11 +29,12 @@ from fidelity import (
     Setting,
     add_episode_arguments,
     best_proxy,
+    estimator_digest,
     fidelity_table,
-    load,
     load_episodes,
     paired,
     paired_table,
+    resume,
     run,
     save,
     vanilla_responses,
@@ -58,7 +59,7 @@ def parse_setting(text: str) -> Setting:
         value = (tuple(int(x) for x in v.split("+")) if k == "compress_views" else
                  v == "True" if v in ("True", "False") else int(v) if v.lstrip("-").isdigit() else float(v))
         options.append((k, value))
-    return Setting(parts[0], float(parts[1]), tuple(options))
+    return Setting(parts[0], float(parts[1]), tuple(sorted(options)))  # one label whatever the order typed
 
 
 def default_settings(views: int) -> list[Setting]:
@@ -106,15 +107,19 @@ def _run(args: argparse.Namespace) -> list[Result]:
     target, episodes, pairs = data.target, data.episodes, data.pairs
     estimators = {}
     for path in args.estimator:
-        est = jnd_patch.load_estimator(path).eval()
-        estimators["jnd" if len(args.estimator) == 1 else f"jnd[{Path(path).stem}]"] = est
+        key = "jnd" if len(args.estimator) == 1 else f"jnd[{Path(path).stem}]"
+        if key in estimators:
+            raise SystemExit(f"--estimator: two files named {Path(path).name}; their rows would share the name "
+                             f"{key}: rename one")
+        estimators[key] = jnd_patch.load_estimator(path).eval()
     torch.manual_seed(0)
     estimators[UNTRAINED] = jnd_patch.JNDEstimator(next(iter(estimators.values())).config).eval()
     settings = [parse_setting(s) for s in args.settings] if args.settings else default_settings(target.views)
     rankers = [r for r in args.rankers if r != "jnd"] + ([] if "jnd" not in args.rankers else
                                                            [k for k in estimators if k != UNTRAINED])
-    meta = data.meta(args.policy, estimators=args.estimator, demos=Path(args.demos).name)
-    done: list[Result] = load(args.out)[1] if Path(args.out).exists() else []
+    meta = data.meta(args.policy, estimators=args.estimator, demos=Path(args.demos).name,
+                     estimator_sha256=[estimator_digest(p) for p in args.estimator])
+    done: list[Result] = resume(args.out, meta)
     have = {(r.setting.label, r.ranker) for r in done}
 
     t0 = time.perf_counter()

@@ -13,7 +13,8 @@ from the patched run's own previous query).
 
 Printed per group: the fidelity table, the worst query of each episode, the deviation split by
 the phase vanilla is in (gripper open: reaching and grasping; closed: carrying), and ``jnd``
-against every proxy on the same pairs (sign test, bootstrap interval). The states are the
+against every proxy on the same pairs (episode-level: sign test over episodes, bootstrap interval
+resampling episodes). The states are the
 benchmark's: this is a diagnosis of a result, never a place to choose a setting.
 
     python benchmarks/bench_lost_episodes.py --model checkpoints/bc-oft-object \\
@@ -26,6 +27,7 @@ benchmark's: this is a diagnosis of a result, never a place to choose a setting.
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 from pathlib import Path
@@ -76,6 +78,15 @@ def split_episodes(records: list[dict], lost_label: str) -> tuple[dict[str, list
         if closed_loop.succeeded(rec) and ep in other.records:
             groups["kept" if closed_loop.succeeded(other.records[ep]) else "lost"].append(ep)
     return groups, dict(vanilla.records)
+
+
+def records_estimator(records: list[dict]) -> str:
+    """The estimator file the records' rows ran with (``--estimator`` where they name several or none)."""
+    names = sorted({r["estimator"] for r in records if r.get("estimator")})
+    if len(names) != 1:
+        raise JNDPatchError(f"the records name {len(names)} estimator files ({', '.join(names) or 'none'}); "
+                            "pass --estimator")
+    return names[0]
 
 
 def frames_dir_of(frames_dir: Path, ep: Episode) -> Path:
@@ -147,7 +158,7 @@ def summary_table(by_group: dict[str, list[Result]], lengths: dict[str, list[int
 def main(argv: list[str] | None = None) -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--model", required=True, help="the policy the records rolled out (checkpoints/bc-...)")
-    p.add_argument("--estimator", help="default: MODEL/jnd-estimator.safetensors")
+    p.add_argument("--estimator", help="default: the one the records' rows ran with")
     p.add_argument("--records", nargs="+", required=True, help="closed-loop grid directories (episodes*.jsonl)")
     p.add_argument("--lost", required=True, help="the row whose lost episodes to study, as the paired page names it "
                    "(e.g. budgeted_0.875_jnd, or 'budgeted_0.875_jnd [ROW_ID]' where several settings share a label)")
@@ -167,8 +178,10 @@ def _run(args: argparse.Namespace) -> None:
     from jnd_patch.libero.run import default_loader
     from jnd_patch.training.train import load_target
 
-    records = closed_loop.load(args.records)
-    groups, vanilla_records = split_episodes([r for r in records if r["model"] == args.model], args.lost)
+    model = os.path.normpath(args.model)  # as the rollouts record it
+    records = [r for r in closed_loop.load(args.records) if r["model"] == model]
+    groups, vanilla_records = split_episodes(records, args.lost)
+    estimator_path = args.estimator or records_estimator(records)
     if args.max_episodes is not None:
         groups = {g: eps[:args.max_episodes] for g, eps in groups.items()}
     print(f"{args.model}: vanilla won {sum(map(len, groups.values()))} of the episodes both rows ran; "
@@ -191,11 +204,15 @@ def _run(args: argparse.Namespace) -> None:
           "their records, bit for bit (same actions digest), and are scored\n")
 
     target = load_target(args.model)
-    estimator = jnd_patch.load_estimator(args.estimator or f"{args.model}/jnd-estimator.safetensors").eval()
+    estimator = jnd_patch.load_estimator(estimator_path).eval()
+    print(f"estimator: {estimator_path}\n")
     by_group: dict[str, list[Result]] = {}
     lengths = {g: [len(e) - 1 for e in eps] for g, eps in episodes.items()}
     phases: dict[str, list[bool]] = {}
     for group, eps in episodes.items():
+        if not eps:  # the row lost (or kept) none, or every one was skipped
+            print(f"**{group}**: no episodes to score\n")
+            continue
         vanilla = vanilla_responses(target, eps)
         phases[group] = gripper_open(vanilla)
         by_group[group] = [run(target, eps, vanilla, parse_setting(s), r, estimator if r == "jnd" else None,
@@ -206,7 +223,7 @@ def _run(args: argparse.Namespace) -> None:
               f"(mean ± sd over pairs)\n\n{fidelity_table(results, ['L1', 'grip'])}\n")
     print("chunk L1 by group: the worst query of each episode (mean over episodes) and the phase vanilla is in "
           "(pairs in brackets)\n")
-    print(summary_table(by_group, lengths, phases) + "\n")
+    print(summary_table(by_group, {g: lengths[g] for g in by_group}, phases) + "\n")
     rows = []
     for group, results in by_group.items():
         for setting in args.settings:
@@ -216,8 +233,8 @@ def _run(args: argparse.Namespace) -> None:
                 if mine is not None and other.ranker != "jnd" and other.setting.label == label:
                     rows.append((f"{label}, {group}", paired(mine, other, "L1")))
     if rows:
-        print("paired on the same pairs: jnd against each proxy (gain > 0 favours jnd; two-sided sign test, "
-              "bootstrap 95 % interval)\n")
+        print("paired on the same pairs: jnd against each proxy (gain > 0 favours jnd; the episode is the unit: "
+              "two-sided sign test over episodes, bootstrap 95 % interval resampling episodes)\n")
         print(paired_table(rows) + "\n")
     for group, eps in groups.items():
         print(f"{group}: " + ", ".join(f"task {t} trial {i}" for _, t, i in eps))

@@ -39,12 +39,15 @@ from fidelity import (
     Result,
     Setting,
     add_episode_arguments,
+    check_measured_alike,
     constant_estimator,
+    estimator_digest,
     fidelity_table,
     load,
     load_episodes,
     paired,
     paired_table,
+    resume,
     run,
     save,
     vanilla_responses,
@@ -150,22 +153,22 @@ def main(argv: list[str] | None = None) -> list[Result]:
 def _run(args: argparse.Namespace) -> list[Result]:
 
     data = load_episodes(args)
-    target, episodes, pairs, demo_ids, stride = data.target, data.episodes, data.pairs, data.demo_ids, data.stride
+    target, episodes, pairs = data.target, data.episodes, data.pairs
     est = jnd_patch.load_estimator(args.estimator).eval()
-    meta = data.meta(args.policy, estimator=args.estimator, demos=Path(args.demos).name)
+    meta = data.meta(args.policy, estimator=args.estimator, demos=Path(args.demos).name,
+                     estimator_sha256=[estimator_digest(args.estimator)])
     fixed = [(Setting("strict_guarded", r), k) for r in RATIOS for k in args.rankers]
     thresholds = [(Setting("jnd_threshold", 1.0, (("margin", m),)), k) for k in ("jnd", CONSTANT)
                   for m in args.margins]
     thresholds += [(Setting("jnd_threshold", r, (("margin", EVERY_TOKEN),)), k) for k in ("jnd", CONSTANT)
                    for r in RATIOS]
     estimators = {"jnd": est, CONSTANT: constant_estimator(est.config)}
-    resumed: list[Result] = load(args.out)[1] if Path(args.out).exists() else []
+    resumed: list[Result] = resume(args.out, meta)
     source: list[Result] = []
     if args.source:
-        src_meta, src = load(args.source)
-        same = (src_meta["policy"], src_meta["demo_ids"], src_meta.get("sources", data.sources), src_meta["stride"])
-        if same != (args.policy, demo_ids, data.sources, stride):
-            raise SystemExit(f"{args.source} was measured on other episodes or another policy: {src_meta}")
+        src_meta, src = load(args.source)  # its jnd rows stand beside this run's: the same episodes and estimator
+        check_measured_alike(src_meta, meta, args.source, ("policy", "demo_ids", "sources", "stride", "pairs",
+                                                           "estimator_sha256"))
         source = [r for r in src if (r.setting, r.ranker) in set(fixed)]
     done = unique_rows(resumed, source)
     have = {(r.setting, r.ranker) for r in done}
@@ -190,12 +193,15 @@ def _run(args: argparse.Namespace) -> list[Result]:
     metrics = [m for m in METRICS if m in rows[0].metrics]
     print(fidelity_table(rows, metrics) + "\n")
     fixed_rows = [r for r in rows if r.setting.policy != "jnd_threshold"]
-    comparisons = []
+    comparisons, uncompared = [], []
     for r in rows:
         if r.setting.policy != "jnd_threshold":
             continue
         mine = statistics.mean(r.flops)
-        costlier = [f for f in fixed_rows if statistics.mean(f.flops) >= mine] or fixed_rows
+        costlier = [f for f in fixed_rows if statistics.mean(f.flops) >= mine]
+        if not costlier:  # a cheaper baseline would flatter it: no comparison
+            uncompared.append(f"- {r.setting.label} ({r.ranker}): FLOPs {mine:.3f}, more than every fixed ratio")
+            continue
         near = min(costlier, key=lambda f: abs(statistics.mean(f.flops) - mine))
         same = [f for f in fixed_rows if f.setting == near.setting]  # every ranker at that ratio
         for metric in metrics:
@@ -215,6 +221,8 @@ def _run(args: argparse.Namespace) -> list[Result]:
     print("paired: each jnd_threshold row against the best ranker at the cheapest fixed ratio spending at least "
           "as many mean FLOPs (gain > 0 favours jnd_threshold):\n")
     print(paired_table(comparisons))
+    if uncompared:
+        print("\nnot compared (no fixed ratio spends as many FLOPs):\n\n" + "\n".join(uncompared))
     if learned:
         print("\npaired: what the learned tolerance adds, trained estimator against constant tolerance in the same "
               "setting (gain > 0 favours the trained estimator):\n")

@@ -9,12 +9,16 @@ query (a *pair*: previous and current frame) compares the patched response with 
 one on the same observation:
 
 - OpenVLA layout: agreement of the 7 greedy action tokens, KL(P_vanilla || P_patched) over the
-  256 action bins at the 7 positions of the patched model's own greedy decode;
+  256 action bins at the 7 decode positions, each model at its own greedy decode (after the first
+  token they disagree on, the two distributions condition on different prefixes; the token
+  agreement counts that disagreement);
 - OFT layout: L1 between the (8, 7) normalised action chunks (summed over the 7 dimensions,
   mean over the 8 steps), and agreement of the gripper command (open / close at 0.5) over the chunk.
 
-Paired statistics compare two rankers on the same pairs: a two-sided sign test and a bootstrap
-95 % interval of the mean difference.
+Paired statistics compare two rankers on the same pairs, with the episode as the unit: the pairs
+of one episode share its scene and the stale K/V of its previous queries, so they are not
+independent. The sign test counts episodes whose mean difference favours one side; the 95 %
+interval of the mean difference per pair is a bootstrap that resamples whole episodes.
 """
 
 from __future__ import annotations
@@ -69,6 +73,7 @@ class Result:
     achieved: list[float] = field(default_factory=list)
     seeds: int = 1
     primary_kept: list[float] = field(default_factory=list)  # two views: share of the kept tokens in view 0
+    lengths: list[int] = field(default_factory=list)  # scored pairs of each episode, in order: the tests' unit
 
     def mean(self, key: str) -> float:
         return statistics.mean(self.metrics[key])
@@ -80,7 +85,7 @@ class Result:
         return {"setting": self.setting.label, "policy": self.setting.policy, "ratio": self.setting.ratio,
                 "options": dict(self.setting.options), "ranker": self.ranker, "seeds": self.seeds,
                 "metrics": self.metrics, "flops": self.flops, "achieved": self.achieved,
-                "primary_kept": self.primary_kept}
+                "primary_kept": self.primary_kept, "lengths": self.lengths}
 
 
 # ---- data ---------------------------------------------------------------------------------------
@@ -253,7 +258,7 @@ def run(target, episodes, vanilla, setting: Setting, ranker: str, estimator, see
         progress=None) -> Result:
     """Replay the episodes under one setting; metrics per scored pair (mean over ``seeds``)."""
     per_seed: list[dict[str, list[float]]] = []
-    res = Result(setting, ranker, seeds=len(seeds))
+    res = Result(setting, ranker, seeds=len(seeds), lengths=[max(len(e) - 1, 0) for e in episodes])
     for seed in seeds:
         m: dict[str, list[float]] = {}
         with jnd_patch.apply(target.model, estimator, policy=setting.policy, ratio=setting.ratio, seed=seed,
@@ -286,10 +291,13 @@ def sign_test(diff: np.ndarray) -> float:
     return min(1.0, 2 * tail)
 
 
-def bootstrap_interval(diff: np.ndarray, samples: int = 10000, seed: int = 0) -> tuple[float, float]:
-    """95 % percentile bootstrap interval of the mean of ``diff`` (pairs resampled)."""
+def bootstrap_interval(sums: np.ndarray, counts: np.ndarray, samples: int = 10000,
+                       seed: int = 0) -> tuple[float, float]:
+    """95 % percentile bootstrap interval of a mean per pair, whole episodes resampled (``sums``: each
+    episode's summed differences, ``counts``: its pairs)."""
     rng = np.random.default_rng(seed)
-    means = diff[rng.integers(0, len(diff), (samples, len(diff)))].mean(1)
+    pick = rng.integers(0, len(sums), (samples, len(sums)))
+    means = sums[pick].sum(1) / counts[pick].sum(1)
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
@@ -298,19 +306,28 @@ class Paired:
     metric: str
     a: str
     b: str
-    mean_diff: float  # mean of (a - b), oriented so > 0 means a is better
-    interval: tuple[float, float]
-    wins: int
+    mean_diff: float  # mean of (a - b) per pair, oriented so > 0 means a is better
+    interval: tuple[float, float]  # episodes resampled
+    wins: int  # episodes whose mean difference favours a
     losses: int
-    p: float
+    p: float  # sign test over the episodes
 
 
 def paired(a: Result, b: Result, metric: str) -> Paired:
-    """``a`` against ``b`` on the same pairs; differences oriented so that positive favours ``a``."""
+    """``a`` against ``b`` on the same pairs, episode by episode; positive differences favour ``a``.
+    Refused: rows not on the same episodes (their ``lengths`` differ), or saved without them."""
+    if not a.lengths or a.lengths != b.lengths or sum(a.lengths) != len(a.metrics[metric]) \
+            or len(a.metrics[metric]) != len(b.metrics[metric]):
+        raise ValueError(f"{a.setting.label} {a.ranker} and {b.ranker} are not on the same scored episodes "
+                         f"({len(a.metrics[metric])} pairs in {a.lengths or '?'} against {len(b.metrics[metric])} "
+                         f"in {b.lengths or '?'}); rerun both into a new --out")
     sign = 1.0 if METRICS[metric][1] else -1.0
     diff = sign * (np.asarray(a.metrics[metric]) - np.asarray(b.metrics[metric]))
-    return Paired(metric, a.ranker, b.ranker, float(diff.mean()), bootstrap_interval(diff), int((diff > 0).sum()),
-                  int((diff < 0).sum()), sign_test(diff))
+    counts = np.asarray([n for n in a.lengths if n > 0])
+    sums = np.asarray([d.sum() for d in np.split(diff, np.cumsum(a.lengths)[:-1]) if len(d)])
+    per_episode = sums / counts
+    return Paired(metric, a.ranker, b.ranker, float(diff.mean()), bootstrap_interval(sums, counts),
+                  int((per_episode > 0).sum()), int((per_episode < 0).sum()), sign_test(per_episode))
 
 
 def best_proxy(results: Sequence[Result], metric: str, exclude: Sequence[str]) -> Result:
@@ -340,12 +357,46 @@ def fidelity_table(results: Sequence[Result], metrics: Sequence[str]) -> str:
 
 
 def paired_table(rows: Sequence[tuple[str, Paired]]) -> str:
-    lines = ["| setting | metric | row | against | mean gain (95 % CI) | wins / losses | sign test p |",
+    lines = ["| setting | metric | row | against | mean gain per pair (95 % CI, episodes resampled) | "
+             "episodes better / worse | sign test p (episodes) |",
              "|---|---|---|---|---|---|---|"]
     for label, p in rows:
         lines.append(f"| {label} | {METRICS[p.metric][0]} | {p.a} | {p.b} | {p.mean_diff:+.4f} "
                      f"({p.interval[0]:+.4f}, {p.interval[1]:+.4f}) | {p.wins} / {p.losses} | {p.p:.3g} |")
     return "\n".join(lines)
+
+
+def estimator_digest(path: str | Path) -> str:
+    """The estimator's weights digest (a file, or the weights of a ``save_pretrained`` directory): a file
+    retrained in place is another measurement."""
+    from jnd_patch.estimators.io import WEIGHTS_NAME
+    from jnd_patch.libero.records import file_digest
+
+    p = Path(path)
+    return file_digest(p / WEIGHTS_NAME if p.is_dir() else p)
+
+
+def _same(value) -> str:
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def check_measured_alike(saved: dict, now: dict, path: str | Path, keys: Sequence[str] | None = None) -> None:
+    """Refuse rows of ``path`` measured otherwise than this run (``keys`` of the metas, default all of
+    ``now``'s): other episodes, pairs, stride, policy or estimator file content."""
+    diffs = [k for k in (keys or sorted(now)) if _same(saved.get(k)) != _same(now.get(k))]
+    if diffs:
+        shown = "; ".join(f"{k}: {_same(saved.get(k))[:80]} there, {_same(now.get(k))[:80]} now" for k in diffs)
+        raise SystemExit(f"{path} holds rows measured otherwise ({shown}): pass a new --out, or the flags it was "
+                         "measured with")
+
+
+def resume(path: str | Path, meta: dict) -> list[Result]:
+    """The rows already in ``path`` (none if it does not exist), if measured as ``meta`` says."""
+    if not Path(path).exists():
+        return []
+    saved, rows = load(path)
+    check_measured_alike(saved, meta, path)
+    return rows
 
 
 def save(results: Sequence[Result], path: str | Path, meta: dict) -> None:
@@ -360,5 +411,5 @@ def load(path: str | Path) -> tuple[dict, list[Result]]:
         setting = Setting(r["policy"], r["ratio"], tuple(sorted((k, tuple(v) if isinstance(v, list) else v)
                                                                 for k, v in r["options"].items())))
         out.append(Result(setting, r["ranker"], r["metrics"], r["flops"], r["achieved"], r["seeds"],
-                          r.get("primary_kept", [])))
+                          r.get("primary_kept", []), r.get("lengths", [])))
     return data["meta"], out

@@ -61,6 +61,13 @@ def test_margin_rule_names_the_smallest_margin_that_meets_the_flops_target(bench
     assert "0.25" not in text  # the constant-tolerance control is not the estimator's rule
 
 
+def test_settings_parse_to_one_label_whatever_the_option_order(bench):
+    parse = bench["bench_jnd"].parse_setting
+    a, b = parse("budgeted:0.875:per_view_budget=True,compress_views=0"), parse(
+        "budgeted:0.875:compress_views=0,per_view_budget=True")
+    assert a == b and a.label == "budgeted 0.875 compress_views=(0,) per_view_budget=True"
+
+
 def test_sign_test_exact_values(bench):
     sign_test = bench["fidelity"].sign_test
     assert sign_test(np.ones(10)) == pytest.approx(2 / 2**10)
@@ -75,21 +82,40 @@ def test_sign_test_exact_values(bench):
 def test_bootstrap_interval_brackets_the_mean(bench):
     f = bench["fidelity"]
     diff = np.random.default_rng(0).normal(0.5, 1.0, 200)
-    lo, hi = f.bootstrap_interval(diff)
+    lo, hi = f.bootstrap_interval(diff, np.ones(200))
     assert lo < diff.mean() < hi and hi - lo < 0.5
-    assert f.bootstrap_interval(np.full(7, 0.25)) == pytest.approx((0.25, 0.25))
+    assert f.bootstrap_interval(np.full(7, 0.5), np.full(7, 2)) == pytest.approx((0.25, 0.25))
 
 
 def test_paired_orientation_follows_the_metric(bench):
     f = bench["fidelity"]
     setting = f.Setting("budgeted", 0.5)
-    a = f.Result(setting, "a", {"KL": [0.1, 0.2, 0.3], "agree": [1.0, 1.0, 0.5]})
-    b = f.Result(setting, "b", {"KL": [0.2, 0.4, 0.3], "agree": [0.5, 1.0, 0.0]})
+    a = f.Result(setting, "a", {"KL": [0.1, 0.2, 0.3], "agree": [1.0, 1.0, 0.5]}, lengths=[1, 1, 1])
+    b = f.Result(setting, "b", {"KL": [0.2, 0.4, 0.3], "agree": [0.5, 1.0, 0.0]}, lengths=[1, 1, 1])
     kl = f.paired(a, b, "KL")  # lower KL is better: a wins twice, ties once
     assert (kl.wins, kl.losses) == (2, 0) and kl.mean_diff == pytest.approx(0.1)
     agree = f.paired(a, b, "agree")  # higher agreement is better
     assert (agree.wins, agree.losses) == (2, 0) and agree.mean_diff == pytest.approx(1 / 3)
     assert f.best_proxy([a, b], "KL", ()).ranker == "a" and f.best_proxy([a, b], "agree", ["a"]).ranker == "b"
+
+
+def test_paired_counts_episodes_not_pairs(bench):
+    """The pairs of one episode are not independent (one scene, stale K/V from its earlier queries): the
+    sign test counts episodes and the interval resamples episodes. The first version counted pairs,
+    so one long episode where a wins 30 pairs gave p ~ 1e-9; as one episode against two it is p = 1."""
+    f = bench["fidelity"]
+    setting = f.Setting("budgeted", 0.5)
+    a = f.Result(setting, "a", {"L1": [0.1] * 30 + [0.5, 0.5]}, lengths=[30, 0, 1, 1])  # an unscored episode
+    b = f.Result(setting, "b", {"L1": [0.2] * 30 + [0.4, 0.4]}, lengths=[30, 0, 1, 1])
+    p = f.paired(a, b, "L1")
+    assert (p.wins, p.losses, p.p) == (1, 2, 1.0)
+    assert p.mean_diff == pytest.approx((30 * 0.1 - 2 * 0.1) / 32)  # still the mean per pair
+    lo, hi = p.interval  # resampling three episodes: all-a-wins (+0.1) and all-b-wins (-0.1) both possible
+    assert lo < 0 < hi
+    for other in (f.Result(setting, "b", {"L1": [0.2] * 32}, lengths=[31, 0, 1, 0]),
+                  f.Result(setting, "b", {"L1": [0.2] * 32})):  # other episodes; saved without lengths
+        with pytest.raises(ValueError, match="not on the same scored episodes"):
+            f.paired(a, other, "L1")
 
 
 def test_constant_estimator_gives_every_token_the_same_tolerance(bench):
@@ -145,6 +171,11 @@ def test_bench_jnd_and_pareto_run_and_resume(bench, demo_file, tmp_path, capsys)
     assert [r.metrics for r in again] == [r.metrics for r in rows]
     text = assert_results_page(page, "python benchmarks/bench_jnd.py")
     assert "--markdown" in text and "| budgeted 0.5 | chunk L1 | jnd |" in text and "paired: jnd" in text
+    # rows measured otherwise are refused, not resumed under this run's command (the first version skipped
+    # them by label: a --max-queries 2 try then stood in for the full run)
+    with pytest.raises(SystemExit, match=r"measured otherwise \(pairs: 4 there, 2 now"):
+        bench["bench_jnd"].main([*argv, "--max-queries", "2"])
+    assert r.lengths == [2, 2]  # the episodes, the paired tests' unit
 
     plot = tmp_path / "pareto.png"
     prows = bench["bench_pareto"].main(["--policy", str(OFT_POLICY), "--estimator", est, "--demos", str(demo_file),
@@ -400,6 +431,14 @@ def test_lost_and_kept_are_the_episodes_vanilla_won_split_by_the_row(lost):
     records += [rec("budgeted", 0.875, "jnd", e, True, model="m2", row_id=r) for r in "RP" for e in eps]
     with pytest.raises(jnd_patch.JNDPatchError, match=r"a row of 2 models \(m, m2\); pass --records of one model"):
         lost.split_episodes(records, "budgeted_0.875_jnd [R]")
+
+
+def test_lost_episodes_score_with_the_estimator_the_rows_ran_with(lost):
+    # the first version always took MODEL/jnd-estimator.safetensors, whatever the records' rows used
+    records = [{"estimator": "est/a.safetensors"}, {"estimator": "est/a.safetensors"}, {"estimator": None}]
+    assert lost.records_estimator(records) == "est/a.safetensors"
+    with pytest.raises(jnd_patch.JNDPatchError, match=r"2 estimator files \(est/a.safetensors, est/b.safetensors\)"):
+        lost.records_estimator([*records, {"estimator": "est/b.safetensors"}])
 
 
 def test_per_episode_and_phase_cut_pairs_back_into_episodes(lost):
