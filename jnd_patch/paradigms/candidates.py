@@ -29,7 +29,9 @@ class CandidateOptions(ParadigmOptions):
     k_stable: int | None = None
     """At most this many stable patches per view; None: VLA-Cache's value for the backbone (``K_STABLE``)."""
     k_protect: int | None = None
-    """The most attended patches per view never compressed (K_a when pruning); None: ``K_PROTECT``'s value."""
+    """The most attended patches per view, left out of the candidates (K_a when pruning); a fixed budget
+    (``strict_guarded``, ``budgeted``) still fills from them when the candidates fall short. None:
+    ``K_PROTECT``'s value."""
 
     def __post_init__(self) -> None:
         super().__post_init__()
