@@ -225,6 +225,11 @@ class PatchHandle:
                 return
             self._refuse(f"a prefill with visual tokens must start from an empty KV cache, got one holding "
                          f"{compat.cache_length(cache)} tokens; pass past_key_values=None (a new cache) per step")
+        fixed = compat.fixed_size_cache(cache) if self.settings.ratio else None
+        if fixed is not None:
+            self._refuse(f"a {fixed} cannot take a compressed prefill (the patch writes each layer's K/V, "
+                         "shorter where pruned, without cache_position); pass no cache or a DynamicCache "
+                         "(generate's default: drop cache_implementation='static'), or use ratio=0")
         if x.shape[0] != 1:
             self._refuse(f"batch size {x.shape[0]} is not supported: the patch keeps one episode's state; "
                          "run one observation per call (batch size 1)")

@@ -11,6 +11,8 @@
 
 from __future__ import annotations
 
+import inspect
+
 import pytest
 import torch
 
@@ -170,6 +172,19 @@ def _filled_cache(vla, ids, embeds):
     vla.language_model(inputs_embeds=embeds, use_cache=True, **{compat.CACHE_KWARG: cache})
 
 
+def _static_cache(vla, ids, embeds):
+    from transformers.cache_utils import StaticCache
+
+    config, n = vla.language_model.config, embeds.shape[1] + 8
+    if "max_batch_size" in inspect.signature(StaticCache).parameters:  # transformers 4.40
+        cache = StaticCache(config, 1, n, "cpu", embeds.dtype)
+    else:
+        cache = StaticCache(config=config, max_cache_len=n)
+    # unrefused, 4.40.1 fails inside the cache ("cache_position is a required argument") and 5.27.1
+    # with a mask of the wrong size: drop the refusal in PatchHandle._before_decoder to see them
+    vla.language_model(inputs_embeds=embeds, use_cache=True, **{compat.CACHE_KWARG: cache})
+
+
 def _other_grid(vla, ids, embeds):
     run(vla, ids, random_pixel_values(0, views=2))  # 512 visual tokens for a 256-token layout
 
@@ -177,6 +192,7 @@ def _other_grid(vla, ids, embeds):
 REFUSALS = {
     "padded mask": (_padded, "padded inputs are not supported"),
     "non-empty cache": (_filled_cache, "must start from an empty KV cache"),
+    "fixed-size cache": (_static_cache, "a StaticCache cannot take a compressed prefill"),
     "grid mismatch": (_other_grid, "projector gave 512 visual tokens, the layout expects 256"),
 }
 

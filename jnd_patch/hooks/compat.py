@@ -85,6 +85,21 @@ def find_cache(kwargs: dict[str, Any]) -> Any:
     return None
 
 
+def fixed_size_cache(cache: Any) -> str | None:
+    """The class name of a cache the patch cannot write a compressed prefill into, else None.
+
+    Pruning leaves each later layer a shorter K/V, and reuse writes the visual block by index; both
+    append through ``Cache.update`` without ``cache_position``, which a ``DynamicCache`` (the default
+    of every forward and of ``generate``) or a legacy tuple takes, and a preallocated ``StaticCache``
+    (``generate(cache_implementation="static")``) or any other cache class does not.
+    """
+    from transformers.cache_utils import DynamicCache
+
+    if cache is None or isinstance(cache, (tuple, list, DynamicCache)):
+        return None
+    return type(cache).__name__
+
+
 def cache_length(cache: Any, layer: int = 0) -> int:
     """Tokens already in ``cache`` at ``layer`` (legacy tuples, Cache objects or None)."""
     if cache is None:
