@@ -117,11 +117,13 @@ class PatchHandle:
 
     def remove(self) -> None:
         """Restore every patched forward, drop every hook and copy guard; the model is the original again."""
-        self._attached.remove()
-        for key in (self.model, self.decoder):
-            if _PATCHED.get(key) is self:
-                del _PATCHED[key]
-        self.plan = None
+        try:
+            self._attached.remove()
+        finally:  # even when something else changed a patched attribute: this handle is gone either way
+            for key in (self.model, self.decoder):
+                if _PATCHED.get(key) is self:
+                    del _PATCHED[key]
+            self.plan = None
 
     @property
     def last_frames(self) -> torch.Tensor | None:

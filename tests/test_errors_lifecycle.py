@@ -103,3 +103,23 @@ def test_the_handle_itself_cannot_be_copied_or_pickled(vla, estimator):
             copy.deepcopy(handle)
         with pytest.raises(JNDPatchError, match="a PatchHandle cannot be pickled"):
             pickle.dumps(handle)
+
+
+def test_remove_restores_the_rest_when_something_else_deleted_a_patched_forward(ids, frames, estimator):
+    """A forward of ours deleted by another tool after apply: remove() still restores every other
+    module, unregisters the handle, and then names what it could not restore. Make ``undo`` in
+    ``Attachments.remove`` re-raise (the loop it had) to see this fail with the rest left patched."""
+    vla, pristine = SmallOpenVLA(seed=0), SmallOpenVLA(seed=0)
+    attrs = _instance_attrs(pristine)
+    ref = run(pristine, ids, frames[0])[1]
+    handle = jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5)
+    run(vla, ids, frames[0])
+    touched = [t.module for t in handle._attached._touched.values() if "forward" in t.module.__dict__]
+    assert len(touched) > 2
+    del touched[-1].forward  # the last one installed is undone first: a loop that stopped there leaves the rest
+    with pytest.raises(JNDPatchError, match=r"could not be restored: .*forward"):
+        handle.remove()
+    assert _instance_attrs(vla) == attrs and _hooks(vla) == _hooks(pristine)
+    assert torch.equal(run(vla, ids, frames[0])[1], ref)
+    with jnd_patch.apply(vla, estimator, policy="budgeted", ratio=0.5):  # no stale registration
+        run(vla, ids, frames[0])

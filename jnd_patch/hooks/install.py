@@ -145,15 +145,33 @@ class Attachments:
         self._touch(module).hooks.append(handle)
 
     def remove(self) -> None:
-        """Restore every forward, drop every hook and guard, in reverse order of installation."""
-        for t in reversed(list(self._touched.values())):
+        """Restore every forward, drop every hook and guard, in reverse order of installation.
+
+        Goes through everything even if one undo fails (e.g. another tool deleted a forward we had
+        replaced), so one foreign change never leaves the rest of the model patched; then names what
+        could not be restored.
+        """
+        failed: list[str] = []
+
+        def undo(what: str, step: Callable[[], None]) -> None:
+            try:
+                step()
+            except (AttributeError, KeyError, TypeError) as exc:
+                failed.append(f"{what}: {exc}")
+
+        touched, self._touched = list(self._touched.values()), {}
+        for t in reversed(touched):
+            name_of = type(t.module).__name__
             for p in reversed(t.forwards):
-                p.remove()
+                undo(f"{name_of}.{p.attr}", p.remove)
             for h in t.hooks:
                 h.remove()
             for name in GUARDS:
                 if name in t.displaced:
                     object.__setattr__(t.module, name, t.displaced[name])
                 else:
-                    object.__delattr__(t.module, name)
-        self._touched = {}
+                    undo(f"{name_of}.{name}", lambda m=t.module, n=name: object.__delattr__(m, n))
+        if failed:
+            raise JNDPatchError(f"removed the patch, but {len(failed)} attribute(s) were changed by something else "
+                                f"after apply and could not be restored: {'; '.join(failed[:4])}; the rest of the "
+                                "model is restored")
