@@ -118,6 +118,22 @@ def _at_default(name: str, value: Any, scale_layers: bool) -> bool:
     return getattr(make(**context, **{name: value}), name) == getattr(make(**context), name)
 
 
+def canonical_options(options: dict[str, Any]) -> dict[str, Any]:
+    """Each option as its first owner checks and stores it (``margin=1`` -> 1.0, ``compress_views=[1, 0]``
+    -> ``(0, 1)``), whatever the setting: one spelling per value, e.g. for a record key. Refuses what
+    no one reads or a bad value, as ``PatchSettings`` does."""
+    out = {}
+    for name, value in sorted(options.items()):
+        if name in COMMON:
+            out[name] = getattr(PatchSettings(**{name: value}), name)
+            continue
+        owners = _owners(name)
+        if not owners:
+            raise SettingsError(f"unknown option {name!r}; see jnd_patch.PatchSettings")
+        out[name] = getattr(owners[0][2](**{name: value}), name)
+    return out
+
+
 def _not_read(name: str, policy: str, ranker: str) -> str:
     readers = {}
     for kind, who, _ in _owners(name):

@@ -324,6 +324,24 @@ def test_one_spelling_per_model_and_estimator_path(tmp_path):
     assert RolloutConfig(model="openvla/openvla-7b-finetuned-{suite}").model == "openvla/openvla-7b-finetuned-{suite}"
 
 
+def test_one_spelling_per_option_value(tmp_path):
+    """Options enter the key as checked, not as typed: margin=1 and margin=1.0 (or compress_views (1, 0)
+    and [0, 1]) are one row, while the spellings already in committed records keep their keys (use
+    ``repr`` of the typed value in ``Rollout._fingerprint`` to see the first pairs split)."""
+    est = tmp_path / "est.safetensors"  # only its digest is read
+    jnd_patch.save_estimator(jnd_patch.JNDEstimator(jnd_patch.EstimatorConfig(dim=64, reduction=8)), est)
+
+    def row(policy: str = "jnd_threshold", **options) -> str:
+        cfg = RolloutConfig(model="tiny-oft", policies=[policy], estimator=str(est), options=options, out=tmp_path)
+        return Rollout(cfg)._fingerprint("libero_object", Setting(policy, 0.6, "jnd"))[1]["options"]
+
+    assert row(margin=1) == row(margin=1.0) == {"margin": "1.0"}
+    assert row(compress_views=(1, 0)) == row(compress_views=[0, 1]) == {"compress_views": "(0, 1)"}
+    assert row(margin=0.15) == {"margin": "0.15"} and row("budgeted", per_view_budget=True) == {
+        "per_view_budget": "True"}
+    assert row(margin=float("inf")) == {"margin": "inf"}
+
+
 # ---- refusals ---------------------------------------------------------------------------------
 def test_refusals_before_anything_is_loaded(capsys):
     with pytest.raises(JNDPatchError, match="needs an Action-JND estimator.*--estimator"):

@@ -24,6 +24,7 @@ from ..estimators import load_estimator
 from ..families.loading import TINY, Policy, load_policy, policy_dtype, resolve_device
 from ..pages import cpu_model
 from ..patch import apply
+from ..settings import canonical_options
 from . import protocol
 from .config import VANILLA, RolloutConfig, Setting, check_config, expand
 from .env import LiberoTask, load_tasks
@@ -246,7 +247,8 @@ class Rollout:
             base["init_states"] = self.cfg.init_states
         row, full = dict(base), dict(base)
         if s.policy != VANILLA:
-            options = {k: repr(v) for k, v in sorted(self.cfg.options.items())}
+            # as checked, not as typed: margin=1 and margin=1.0 are one row
+            options = {k: repr(v) for k, v in canonical_options(self.cfg.options).items()}
             row |= {"estimator": self.cfg.estimator, "options": options}
             est = expand(self.cfg.estimator, suite)
             full = {**row, "estimator_file": est, "estimator_sha256": file_digest(est) if est else None}
