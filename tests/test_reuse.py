@@ -386,3 +386,20 @@ def test_a_new_prompt_length_carries_only_the_visual_rows_over(vla, ids, frames,
 def run_unpatched(handle, vla, prompt, pv):
     with handle.disabled():
         return run(vla, prompt, pv)
+
+
+def test_the_layer_schedule_does_not_depend_on_the_ranker(vla, ids, frames, estimator):
+    """VLA-Cache's entropy schedule splits one budget over the controlled layers; a ranker reading
+    layer K-1 attention (fastv) must get the same split as one reading none (random), else a ranker
+    comparison under reuse compares two schedules. Records entropy from min(first controlled layer,
+    protection layer) for every ranker; taking the ranker's layer into that min (as it once did) moves
+    the min-max normalisation and fails here."""
+    reused, entropies = {}, {}
+    for ranker in ("random", "fastv"):
+        with jnd_patch.apply(vla, estimator, ratio=0.6, ranker=ranker, schedule="vla_cache") as handle:
+            run(vla, ids, frames[0])
+            entropies[ranker] = handle.state.prev_entropy.clone()
+            run(vla, ids, frames[1])
+            reused[ranker] = dict(handle.last_step.reused)
+    assert torch.equal(entropies["random"], entropies["fastv"])
+    assert reused["random"] == reused["fastv"] and len(set(reused["random"].values())) > 1

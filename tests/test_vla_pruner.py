@@ -218,19 +218,20 @@ def test_history_is_reset_and_only_kept_for_this_ranker(vla, ids, episode, estim
         assert handle.state.action_history == [] and handle.state.action_count == 0  # nothing recorded for fastv
 
 
-def test_vla_pruner_leaves_the_entropy_schedule_as_the_other_attention_rankers_have_it(vla, ids, episode, estimator):
-    """The plugin runs layers 0..K-1 for the action rows; the schedule must still read the same layers.
-    Catches recording entropy from layer 0 (a longer, differently normalised schedule). Layers 6, 9, 11
-    scale to 2, 3, 4: K - 1 = 1, so layer 0 is run for vla_pruner's action rows only."""
+def test_vla_pruner_leaves_the_entropy_schedule_as_the_other_rankers_have_it(vla, ids, episode, estimator):
+    """The plugin runs layers 0..K-1 for the action rows; the schedule must still read the same layers
+    as every other ranker's (from the first controlled layer K, the protection layer being deeper).
+    Catches recording entropy from layer 0 or from K - 1 (a longer, differently normalised schedule).
+    Layers 6, 9, 11 scale to 2, 3, 4: K - 1 = 1, layer 0 is run for vla_pruner's action rows only."""
     got = {}
-    for ranker in ("fastv", "vla_pruner"):
+    for ranker in ("random", "fastv", "vla_pruner"):
         with jnd_patch.apply(vla, estimator, policy="strict_guarded", ratio=0.5, ranker=ranker,
                              layers=(6, 9, 11)) as handle:
             vla.predict_action_tokens(ids, episode[0])
             got[ranker] = handle.state.prev_entropy
             assert handle.state.action_count == (7 * 2 if ranker == "vla_pruner" else 0)  # layers 0 and 1
-    assert got["fastv"].numel() == 12 - 1
-    assert torch.equal(got["fastv"], got["vla_pruner"])
+    assert got["random"].numel() == 12 - 2
+    assert torch.equal(got["random"], got["fastv"]) and torch.equal(got["fastv"], got["vla_pruner"])
 
 
 def test_prune_first_step_falls_back_to_the_semantic_level(vla, ids, episode, estimator):

@@ -97,12 +97,14 @@ class StaleKVReuse(Paradigm):
     def plan_layers(self, layers: dict[str, tuple[int, ...]]) -> dict[str, Any]:
         controlled, protect_layer = layers["layers"], layers["attn_layer"][0]
         ranker_layer = self._ranker_layer(controlled[0])
-        schedule_from = min(controlled[0], protect_layer, *([ranker_layer] if ranker_layer >= 0 else []))
+        # the schedule's layers are the paradigm's, never the ranker's: every ranker gets the same split
+        schedule_from = min(controlled[0], protect_layer)
         # a ranker that reads action rows needs them from every layer before K, so from layer 0
         history = self.ranker.needs_action_history
+        reads_attention = [ranker_layer] if ranker_layer >= 0 else []
+        first = 0 if history else min([schedule_from, *reads_attention])
         return dict(layers=controlled, protect_layer=protect_layer, schedule_from=schedule_from,
-                    ranker_layer=ranker_layer, first_layer=0 if history else schedule_from,
-                    action_until=controlled[0] if history else 0)
+                    ranker_layer=ranker_layer, first_layer=first, action_until=controlled[0] if history else 0)
 
     def new_report(self, step: int) -> StepReport:
         report = super().new_report(step)
