@@ -111,27 +111,27 @@ def _owners(name: str) -> list[tuple[str, str, Any]]:
             + [("ranker", r, cls) for r, cls in RANKERS.items() if name in cls.option_names()])
 
 
-def _at_default(name: str, value: Any, scale_layers: bool) -> bool:
-    """Whether ``value``, checked by the first owner of ``name`` (a wrong value is refused as such), is its default."""
+def _checked(name: str, *value: Any, scale_layers: bool = True) -> Any:
+    """``value`` (none: the default) as the first owner of ``name`` checks and stores it; a wrong one is refused."""
     _, _, make = _owners(name)[0]
     context = {"scale_layers": scale_layers} if issubclass(make, ParadigmOptions) else {}
-    return getattr(make(**context, **{name: value}), name) == getattr(make(**context), name)
+    return getattr(make(**context, **({name: value[0]} if value else {})), name)
+
+
+def _at_default(name: str, value: Any, scale_layers: bool) -> bool:
+    """Whether ``value``, checked by the first owner of ``name``, is its default."""
+    return _checked(name, value, scale_layers=scale_layers) == _checked(name, scale_layers=scale_layers)
 
 
 def canonical_options(options: dict[str, Any]) -> dict[str, Any]:
     """Each option as its first owner checks and stores it (``margin=1`` -> 1.0, ``compress_views=[1, 0]``
     -> ``(0, 1)``), whatever the setting: one spelling per value, e.g. for a record key. Refuses what
     no one reads or a bad value, as ``PatchSettings`` does."""
-    out = {}
-    for name, value in sorted(options.items()):
-        if name in COMMON:
-            out[name] = getattr(PatchSettings(**{name: value}), name)
-            continue
-        owners = _owners(name)
-        if not owners:
-            raise SettingsError(f"unknown option {name!r}; see jnd_patch.PatchSettings")
-        out[name] = getattr(owners[0][2](**{name: value}), name)
-    return out
+    unknown = sorted(set(options) - set(PatchSettings.option_names()))
+    if unknown:
+        raise SettingsError(f"unknown option(s) {unknown}; see jnd_patch.PatchSettings")
+    return {name: getattr(PatchSettings(**{name: value}), name) if name in COMMON else _checked(name, value)
+            for name, value in sorted(options.items())}
 
 
 def _not_read(name: str, policy: str, ranker: str) -> str:

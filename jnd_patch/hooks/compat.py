@@ -17,6 +17,7 @@ import torch
 import transformers
 from packaging.version import Version
 from torch import nn
+from transformers.cache_utils import DynamicCache
 from transformers.models.llama.modeling_llama import apply_rotary_pos_emb, repeat_kv
 
 from ..errors import UnsupportedModelError
@@ -93,8 +94,6 @@ def fixed_size_cache(cache: Any) -> str | None:
     of every forward and of ``generate``) or a legacy tuple takes, and a preallocated ``StaticCache``
     (``generate(cache_implementation="static")``) or any other cache class does not.
     """
-    from transformers.cache_utils import DynamicCache
-
     if cache is None or isinstance(cache, (tuple, list, DynamicCache)):
         return None
     return type(cache).__name__
