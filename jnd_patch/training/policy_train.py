@@ -458,6 +458,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     final = train(cache, cfg, args.out, resume=args.resume, progress=not args.no_progress,
                   command=" ".join([PROG, *sys.argv[1:]] if argv is None else argv), accelerator=acc)
     acc.print(json.dumps(final))
+    acc.end_training()  # destroys the process group: gloo's threads alive at exit abort a rank ("terminate called")
     return 0
 
 

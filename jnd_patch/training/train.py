@@ -399,6 +399,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         last = hist[-1]
         print(f"saved {args.out} at step {last['step']}: loss {last['loss']:.4f}, D_act {last['d_act']:.4f}, "
               f"M {last['M']:.3f}")
+    acc.end_training()  # destroys the process group: gloo's threads alive at exit abort a rank ("terminate called")
     return 0
 
 
