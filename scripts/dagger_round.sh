@@ -5,6 +5,10 @@
 #
 #   WORK=/path/with/30GB nohup bash scripts/dagger_round.sh > dagger.log 2>&1 &
 #
+# Its size: TRIALS training-demo states per task (x 2 draws) for the takeovers (default 10), STEPS fine-tune
+# steps (1500), LRS the fine-tunes' learning rates ("1e-4 3e-4"). With one learning rate there is nothing
+# to choose: stages 4 and 5 are skipped and the fine-tune goes to stage 6 (the other core is free meanwhile).
+#
 # Stages: (1) the suite's 500 demonstrations (skipped if DEMOS holds them), (2) 200 takeover episodes from
 # the policy's training-demo states, (3) two fine-tunes side by side (lr 1e-4 and 3e-4, 1,500 steps),
 # (4) the old policy and both fine-tunes vanilla on the initial states of the policy's held-out demos,
@@ -15,6 +19,8 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 : "${WORK:?set WORK (a directory with about 30 GB free)}"
 MODEL=${MODEL:-checkpoints/bc-oft-object}
+TRIALS=${TRIALS:-10} STEPS=${STEPS:-1500}
+read -r -a LRS <<< "${LRS:-1e-4 3e-4}"
 DEMOS=${DEMOS:-$WORK/suite-demos}
 export MUJOCO_GL=${MUJOCO_GL:-egl} LP_NUM_THREADS=${LP_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
 mkdir -p "$WORK/logs"
@@ -30,32 +36,35 @@ python -m jnd_patch.libero.demos --suite libero_object --demos-per-task 50 --wor
   --no-progress > "$WORK/logs/demos.log" 2>&1
 
 STEP=takeover; stage "2. takeover episodes -> $WORK/takeover"
-both python -m jnd_patch.training.takeover --model "$MODEL" --demos "$DEMOS" --trials 10 --draws 2 \
+both python -m jnd_patch.training.takeover --model "$MODEL" --demos "$DEMOS" --trials "$TRIALS" --draws 2 \
   --max-takeover 160 --out "$WORK/takeover" --shard SHARD --no-progress
 
 STEP=finetune; stage "3. fine-tunes -> $WORK/runs"
 pids=()
-for lr in 1e-4 3e-4; do
+for lr in "${LRS[@]}"; do
   python -m jnd_patch.training.policy_train --demos "$DEMOS" --extra-demos "$WORK/takeover" --init "$MODEL" \
-    --out "$WORK/runs/dagger1-lr$lr" --steps 1500 --lr "$lr" --eval-every 250 --save-every 250 \
+    --out "$WORK/runs/dagger1-lr$lr" --steps "$STEPS" --lr "$lr" --eval-every 250 --save-every 250 \
     --eval-frames 512 --resume --no-progress > "$WORK/logs/finetune-lr$lr.log" 2>&1 & pids+=($!)
 done
 for p in "${pids[@]}"; do wait "$p"; done
 
+if (( ${#LRS[@]} == 1 )); then
+  WINNER="$WORK/runs/dagger1-lr${LRS[0]}"; stage "4-5. one fine-tune, nothing to choose: $WINNER"
+else
 STEP=heldout; stage "4. vanilla on the held-out demos' initial states -> $WORK/heldout"
-for m in "$MODEL" "$WORK/runs/dagger1-lr1e-4" "$WORK/runs/dagger1-lr3e-4"; do
+for m in "$MODEL" "${LRS[@]/#/$WORK/runs/dagger1-lr}"; do
   both python examples/libero_rollout.py --model "$m" --suite libero_object --init-states "heldout-demos:$DEMOS" \
     --trials 5 --policy none --out "$WORK/heldout" --shard SHARD --no-progress
 done
 python -m jnd_patch.libero.paired --out "$WORK/heldout" --markdown "$WORK/heldout-paired.md"
 
 STEP=choose; stage "5. the winner"
-WINNER=$(python - "$WORK" <<'EOF'
+WINNER=$(python - "$WORK" "${LRS[@]}" <<'EOF'
 import json, sys
 from pathlib import Path
 from jnd_patch.libero.records import read_records
 work = Path(sys.argv[1])
-runs = [work / "runs" / f"dagger1-lr{lr}" for lr in ("1e-4", "3e-4")]
+runs = [work / "runs" / f"dagger1-lr{lr}" for lr in sys.argv[2:]]
 recs = [r for r in read_records(work / "heldout") if not r.get("interrupted")]
 def score(run):
     mine = [r for r in recs if Path(r["model"]).resolve() == run.resolve()]
@@ -67,6 +76,7 @@ print(max(runs, key=score))
 EOF
 )
 echo "winner: $WINNER"
+fi
 
 STEP=bench; stage "6. $WINNER on the benchmark's states -> $WORK/bench"
 both python examples/libero_rollout.py --model "$WINNER" --suite libero_object --trials 10 --policy none \
