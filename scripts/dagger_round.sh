@@ -6,7 +6,7 @@
 #   WORK=/path/with/30GB nohup bash scripts/dagger_round.sh > dagger.log 2>&1 &
 #
 # Its size: TRIALS training-demo states per task (x 2 draws) for the takeovers (default 10), STEPS fine-tune
-# steps (1500), LRS the fine-tunes' learning rates ("1e-4 3e-4"). With one learning rate there is nothing
+# steps (1500) with WARMUP of them warming up (200), LRS the fine-tunes' learning rates ("1e-4 3e-4"). With one learning rate there is nothing
 # to choose: stages 4 and 5 are skipped and the fine-tune goes to stage 6 (the other core is free meanwhile).
 #
 # Stages: (1) the suite's 500 demonstrations (skipped if DEMOS holds them), (2) 200 takeover episodes from
@@ -19,7 +19,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 : "${WORK:?set WORK (a directory with about 30 GB free)}"
 MODEL=${MODEL:-checkpoints/bc-oft-object}
-TRIALS=${TRIALS:-10} STEPS=${STEPS:-1500}
+TRIALS=${TRIALS:-10} STEPS=${STEPS:-1500} WARMUP=${WARMUP:-200}
 read -r -a LRS <<< "${LRS:-1e-4 3e-4}"
 DEMOS=${DEMOS:-$WORK/suite-demos}
 export MUJOCO_GL=${MUJOCO_GL:-egl} LP_NUM_THREADS=${LP_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -43,7 +43,7 @@ STEP=finetune; stage "3. fine-tunes -> $WORK/runs"
 pids=()
 for lr in "${LRS[@]}"; do
   python -m jnd_patch.training.policy_train --demos "$DEMOS" --extra-demos "$WORK/takeover" --init "$MODEL" \
-    --out "$WORK/runs/dagger1-lr$lr" --steps "$STEPS" --lr "$lr" --eval-every 250 --save-every 250 \
+    --out "$WORK/runs/dagger1-lr$lr" --steps "$STEPS" --warmup "$WARMUP" --lr "$lr" --eval-every 250 --save-every 250 \
     --eval-frames 512 --resume --no-progress > "$WORK/logs/finetune-lr$lr.log" 2>&1 & pids+=($!)
 done
 for p in "${pids[@]}"; do wait "$p"; done
