@@ -5,12 +5,13 @@
 #
 #   WORK=/path/with/30GB nohup bash scripts/dagger_round.sh > dagger.log 2>&1 &
 #
-# Its size: TRIALS training-demo states per task (x 2 draws) for the takeovers (default 10), STEPS fine-tune
-# steps (1500) with WARMUP of them warming up (200), LRS the fine-tunes' learning rates ("1e-4 3e-4"). With one learning rate there is nothing
-# to choose: stages 4 and 5 are skipped and the fine-tune goes to stage 6 (the other core is free meanwhile).
+# Its size: TRIALS training-demo states per task, two draws each, for the takeovers (default 10), STEPS
+# fine-tune steps (1500), WARMUP of them warming up (200), LRS the fine-tunes' learning rates ("1e-4 3e-4").
+# With one learning rate there is nothing to choose: stages 4 and 5 are skipped and that fine-tune goes to
+# stage 6 (the other core is free while it trains).
 #
-# Stages: (1) the suite's 500 demonstrations (skipped if DEMOS holds them), (2) 200 takeover episodes from
-# the policy's training-demo states, (3) two fine-tunes side by side (lr 1e-4 and 3e-4, 1,500 steps),
+# Stages (defaults): (1) the suite's 500 demonstrations (skipped if DEMOS holds them), (2) 200 takeover
+# episodes from the policy's training-demo states, (3) two fine-tunes side by side (lr 1e-4 and 3e-4),
 # (4) the old policy and both fine-tunes vanilla on the initial states of the policy's held-out demos,
 # (5) the winner by the rule fixed in advance (highest held-out-demo success, ties: the lower held-out
 # chunk L1), (6) the winner on the benchmark's initial states (100 episodes), paired with the old policy.
