@@ -7,9 +7,10 @@
 #
 # Its size: TRIALS training-demo states per task, two draws each, for the takeovers (default 10), STEPS
 # fine-tune steps (1500), WARMUP of them warming up (200), LRS the fine-tunes' learning rates ("1e-4 3e-4"),
-# BENCH_TRIALS benchmark states per task in stage 6 (10). With one learning rate there is nothing to choose:
-# stages 4 and 5 are skipped, that fine-tune goes to stage 6, and the old policy's benchmark episodes run on
-# the core the fine-tune leaves free.
+# EXTRA_WEIGHT the chance a fine-tune batch comes from the takeovers alone (0: uniform aggregation, every
+# row equally likely), BENCH_TRIALS benchmark states per task in stage 6 (10). With one learning rate
+# there is nothing to choose: stages 4 and 5 are skipped, that fine-tune goes to stage 6, and the old
+# policy's benchmark episodes run on the core the fine-tune leaves free.
 #
 # Stages (defaults): (1) the suite's 500 demonstrations (skipped if DEMOS holds them), (2) 200 takeover
 # episodes from the policy's training-demo states, (3) two fine-tunes side by side (lr 1e-4 and 3e-4),
@@ -22,7 +23,7 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 : "${WORK:?set WORK (a directory with about 30 GB free)}"
 MODEL=${MODEL:-checkpoints/bc-oft-object}
-TRIALS=${TRIALS:-10} STEPS=${STEPS:-1500} WARMUP=${WARMUP:-200} BENCH_TRIALS=${BENCH_TRIALS:-10}
+TRIALS=${TRIALS:-10} STEPS=${STEPS:-1500} WARMUP=${WARMUP:-200} BENCH_TRIALS=${BENCH_TRIALS:-10} EXTRA_WEIGHT=${EXTRA_WEIGHT:-0}
 read -r -a LRS <<< "${LRS:-1e-4 3e-4}"
 DEMOS=${DEMOS:-$WORK/suite-demos}
 export MUJOCO_GL=${MUJOCO_GL:-egl} LP_NUM_THREADS=${LP_NUM_THREADS:-1} OMP_NUM_THREADS=${OMP_NUM_THREADS:-1}
@@ -54,8 +55,8 @@ if (( ${#LRS[@]} == 1 )); then  # the free core: the old policy on the benchmark
 fi
 for lr in "${LRS[@]}"; do
   python -m jnd_patch.training.policy_train --demos "$DEMOS" --extra-demos "$WORK/takeover" --init "$MODEL" \
-    --out "$WORK/runs/dagger1-lr$lr" --steps "$STEPS" --warmup "$WARMUP" --lr "$lr" --eval-every 250 --save-every 250 \
-    --eval-frames 512 --resume --no-progress > "$WORK/logs/finetune-lr$lr.log" 2>&1 & pids+=($!)
+    --out "$WORK/runs/dagger1-lr$lr" --steps "$STEPS" --warmup "$WARMUP" --lr "$lr" --extra-weight "$EXTRA_WEIGHT" \
+    --eval-every 250 --save-every 250 --eval-frames 512 --resume --no-progress > "$WORK/logs/finetune-lr$lr.log" 2>&1 & pids+=($!)
 done
 for p in "${pids[@]}"; do wait "$p"; done
 

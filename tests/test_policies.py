@@ -424,6 +424,22 @@ def test_extra_demos_are_training_data_and_keep_the_main_split(demo_dir: Path, t
     train_rows = both.episode_rows(np.array(t["provenance"]["data"]["train_episodes"]))
     drawn = Batches(both, train_rows, "oft", BCOFT.from_pretrained(tuned), 0)
     assert {int(e) for _ in range(20) for e in both.episode[drawn.draw(2)[0]]} >= {4, 5}
+    extra_rows = both.episode_rows(np.array([4, 5]))  # --extra-weight: 1 only the extras, 0 the plain draws
+    only = Batches(both, train_rows, "oft", BCOFT.from_pretrained(tuned), 0, extra_rows=extra_rows, extra_weight=1.0)
+    assert {int(e) for _ in range(20) for e in both.episode[only.draw(2)[0]]} == {4, 5}
+    plain, zero = (Batches(both, train_rows, "oft", BCOFT.from_pretrained(tuned), 0, **kw)
+                   for kw in ({}, {"extra_rows": extra_rows, "extra_weight": 0.0}))
+    for _ in range(5):
+        for got, want in zip(zero.draw(2), plain.draw(2), strict=True):
+            np.testing.assert_array_equal(got, want)
+    half = Batches(both, train_rows, "oft", BCOFT.from_pretrained(tuned), 0, extra_rows=extra_rows, extra_weight=0.5)
+    assert sum(set(both.episode[half.draw(2)[0]]) <= {4, 5} for _ in range(200)) in range(80, 140)
+    for bad, match in ((1.5, "a probability"), (-0.1, "a probability")):
+        with pytest.raises(jnd_patch.JNDPatchError, match=match):
+            Batches(both, train_rows, "oft", BCOFT.from_pretrained(tuned), 0, extra_rows=extra_rows, extra_weight=bad)
+    with pytest.raises(jnd_patch.JNDPatchError, match="pass --extra-demos"):
+        main(["--demos", str(demo_dir), "--out", str(tmp_path / "bad"), "--steps", "1", "--init", str(base),
+              "--extra-weight", "0.5", "--no-progress"])
     with pytest.raises(jnd_patch.JNDPatchError, match="leave the size flags out"):
         main(["--demos", str(demo_dir), "--out", str(tmp_path / "bad"), "--steps", "1", "--init", str(base),
               "--layers", "3", "--no-progress"])

@@ -97,6 +97,7 @@ class BCConfig:
     channels: int = 32
     vision_dim: int = 128
     init: str = ""  # a policy_train checkpoint to start from (fine-tuning: its weights, size and statistics)
+    extra_weight: float = 0.0  # the chance a batch comes from the --extra-demos alone (0: every row equally likely)
 
 
 def action_stats(actions: np.ndarray) -> dict:
@@ -120,14 +121,26 @@ class Batches:
     takes unpadded prompts (as the patch does), so a batch holds one prompt length: with several
     instructions of different lengths, each batch comes from one length, chosen with probability
     proportional to its rows (every row stays equally likely). With one length nothing changes.
+
+    ``extra_weight`` > 0 (DAgger): with that chance a batch comes from ``extra_rows`` alone (the
+    takeover demonstrations, a small share of the rows, which uniform drawing would seldom show),
+    else from all ``rows`` as above; 0 draws exactly what a run without it draws.
     """
 
-    def __init__(self, cache: DemoCache, rows: np.ndarray, family: str, model, seed: int) -> None:
+    def __init__(self, cache: DemoCache, rows: np.ndarray, family: str, model, seed: int, *,
+                 extra_rows: np.ndarray | None = None, extra_weight: float = 0.0) -> None:
         self.cache, self.rows, self.family, self.model = cache, rows, family, model
         self.rng = np.random.default_rng(seed)
         self.views = 2 if family == "oft" else 1
         self.prompts = {text: toy_prompt_ids(text) for text in cache.instructions}
         self.buckets = self.by_length(rows)
+        if not 0.0 <= extra_weight <= 1.0:
+            raise JNDPatchError(f"--extra-weight is a probability in [0, 1], got {extra_weight}")
+        if extra_weight and (extra_rows is None or not len(extra_rows)):
+            raise JNDPatchError(f"--extra-weight {extra_weight} draws batches from the extra demonstrations, and "
+                                "there are none: pass --extra-demos DIR, or leave --extra-weight out")
+        self.extra_weight = float(extra_weight)
+        self.extra_buckets = self.by_length(extra_rows) if self.extra_weight else []
 
     def prompt_length(self, rows: np.ndarray) -> np.ndarray:
         return np.array([len(self.prompts[self.cache.instructions[e]]) for e in self.cache.episode[rows]])
@@ -140,14 +153,18 @@ class Batches:
 
     def draw(self, size: int) -> tuple[np.ndarray, np.ndarray]:
         """``size`` distinct training rows of one prompt length and an augmentation seed for each."""
-        if min(len(b) for b in self.buckets) < size:  # at the first step, not at the step a small bucket is drawn
+        smallest = min(len(b) for b in self.buckets + self.extra_buckets)
+        if smallest < size:  # at the first step, not at the step a small bucket is drawn
             raise JNDPatchError(f"a batch of {size} needs {size} training rows of one prompt length; the smallest "
-                                f"length has {min(len(b) for b in self.buckets)}: lower --batch-size or add "
-                                "demonstrations of its instructions")
-        pool = self.rows
-        if len(self.buckets) > 1:
-            sizes = np.array([len(b) for b in self.buckets])
-            pool = self.buckets[int(self.rng.choice(len(sizes), p=sizes / sizes.sum()))]
+                                f"length has {smallest}: lower --batch-size or add demonstrations of its "
+                                "instructions")
+        buckets = self.buckets
+        if self.extra_weight and self.rng.random() < self.extra_weight:
+            buckets = self.extra_buckets
+        pool = buckets[0]  # one length: all the rows, in order
+        if len(buckets) > 1:
+            sizes = np.array([len(b) for b in buckets])
+            pool = buckets[int(self.rng.choice(len(sizes), p=sizes / sizes.sum()))]
         return self.rng.choice(pool, size=size, replace=False), self.rng.integers(2**62, size=size)
 
     def inputs(self, rows: np.ndarray, seeds: np.ndarray | None = None) -> dict[str, torch.Tensor]:
@@ -352,7 +369,9 @@ def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bo
         state = load_training_state(last / OPTIMIZER, opt)
     objective, opt = acc.prepare(_Objective(model, cfg.family, cfg.label_sigma), opt)
     core = acc.unwrap_model(objective).model
-    batches = Batches(cache, train_rows, cfg.family, core, cfg.seed)
+    extra = {"extra_rows": cache.episode_rows(np.arange(main_eps, cache.num_episodes)),
+             "extra_weight": cfg.extra_weight}
+    batches = Batches(cache, train_rows, cfg.family, core, cfg.seed, **extra)
     if state is not None and state.rng is not None:  # the generators where the checkpoint's run left them
         if state.step != start or len(state.rng) != acc.num_processes:
             raise JNDPatchError(f"{last / OPTIMIZER} holds step {state.step} of {len(state.rng)} process(es); the "
@@ -360,7 +379,7 @@ def train(cache: DemoCache, cfg: BCConfig, out: str | os.PathLike, *, resume: bo
         set_rng_state(state.rng[acc.process_index], acc.device)
         batches.rng.bit_generator.state = state.extra["batches"]
     elif start:
-        batches = Batches(cache, train_rows, cfg.family, core, cfg.seed + start)
+        batches = Batches(cache, train_rows, cfg.family, core, cfg.seed + start, **extra)
         acc.print(f"note: {last} holds no RNG state; the resumed run draws other batches than an uninterrupted one")
     held_eval = np.random.default_rng(cfg.seed).permutation(held_rows)[: cfg.eval_frames]
     train_eval = np.random.default_rng(cfg.seed + 1).permutation(train_rows)[: cfg.eval_frames]
